@@ -1,0 +1,325 @@
+"""Configuration as data: presets (widths of the paper's appendix) and variants (its ablations).
+
+A `PolicyConfig` fully determines the module tree, so a checkpoint's `config.json` is enough to
+rebuild the model. Variants never fork code; they only set fields here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# The JQ garment of the paper, after preprocessing: six torso patches (taxels per patch) and two
+# sleeves pooled around the circumference (16 axial rings each). Region order is fixed.
+JQ_REGION_NAMES: tuple[str, ...] = (
+    "chest",  # 6 x 8
+    "central_back",  # 5 x 8
+    "left_upper_back",  # 2 x 4
+    "right_upper_back",  # 2 x 4
+    "left_shoulder",  # 1 x 4
+    "right_shoulder",  # 1 x 4
+    "left_arm",  # 16 axial x 16 circumferential, pooled -> 16
+    "right_arm",
+)
+JQ_REGION_DIMS: tuple[int, ...] = (48, 40, 8, 8, 4, 4, 16, 16)
+
+VARIANTS: tuple[str, ...] = (
+    "no_tactile",
+    "tactile_no_pred",
+    "tactile_pred",
+    "univlat",
+    "multimodal_input_pred",
+    "pre_dit_tactile_pred",
+    "delta_targets",
+)
+PRESETS: tuple[str, ...] = ("tiny", "gr00t", "pi05")
+MODALITIES: tuple[str, ...] = ("tactile", "proprio", "visual")
+
+
+class ConfigError(ValueError):
+    """A configuration value a user gave is invalid; the message names key, expected, actual."""
+
+
+@dataclass
+class TactileConfig:
+    """Spatial encoder (region MLPs + learned-query cross-attention) and temporal encoder."""
+
+    region_names: tuple[str, ...] = JQ_REGION_NAMES
+    region_dims: tuple[int, ...] = JQ_REGION_DIMS
+    region_hidden_dim: int = 512
+    num_tokens: int = 8  # learned queries = tactile tokens per frame
+    num_heads: int = 8
+    history: int = 4  # frames t-3..t
+    temporal_dim: int = 512  # == token width means no projection (pi0.5 adaptation)
+    temporal_heads: int = 8
+    temporal_ff_dim: int = 1024
+    temporal_layers: int = 1
+    gate_init: float = 0.1  # small: inserted tokens start as a gentle perturbation of the trunk
+
+    @property
+    def feature_dim(self) -> int:
+        return sum(self.region_dims)
+
+
+@dataclass
+class ActionHeadConfig:
+    """Flow-matching DiT head in the structure (and key names) of Isaac-GR00T's."""
+
+    input_embedding_dim: int = 1536  # DiT width = heads x head_dim
+    hidden_size: int = 1024  # state-encoder hidden and action-decoder input widths
+    num_layers: int = 32
+    num_heads: int = 32
+    head_dim: int = 48
+    output_dim: int = 1024
+    backbone_embedding_dim: int = 2048  # cross-attention key/value width
+    vl_self_attention_layers: int = 4
+    vl_self_attention_heads: int = 32
+    vl_self_attention_head_dim: int = 64
+    alternate_vl_attention: bool = True  # even blocks alternate text / image tokens (N1.6+)
+    max_state_dim: int = 132
+    max_action_dim: int = 132
+    action_horizon: int = 40
+    max_seq_len: int = 1024
+    num_embodiments: int = 32
+    embodiment_id: int = 11  # unitree_g1_sonic in the released N1.7 projector table
+    num_inference_steps: int = 4
+    noise_beta_alpha: float = 1.5
+    noise_beta_beta: float = 1.0
+    noise_s: float = 0.999
+    num_timestep_buckets: int = 1000
+    dropout: float = 0.2
+
+    @property
+    def width(self) -> int:
+        return self.num_heads * self.head_dim
+
+
+@dataclass
+class PredictionConfig:
+    """Tactile-anchored prediction of future latents (training only)."""
+
+    horizon: int = 4  # K future steps
+    hidden_dim: int = 512
+    lambda_tactile: float = 0.05
+    lambda_proprio: float = 0.005
+    lambda_visual: float = 0.005
+    beta: float = 1.0  # weight of the SmoothL1 magnitude term
+    ema_decay: float = 0.99
+    context: str = "post_dit"  # post_dit | pre_dit | multimodal_input
+    targets: str = "absolute"  # absolute | delta
+
+    def weight(self, modality: str) -> float:
+        return float(getattr(self, f"lambda_{modality}"))
+
+    @property
+    def modalities(self) -> tuple[str, ...]:
+        """Modalities with a predictor; a zero weight means the predictor is never built."""
+        return tuple(m for m in MODALITIES if self.weight(m) > 0)
+
+
+@dataclass
+class BackboneConfig:
+    """Which frozen vision-language encoder supplies features (see `model/backbone.py`)."""
+
+    kind: str = "embedded"  # embedded (MiniLM + EfficientNet-Lite0) | toy (random, for tests)
+    image_size: int = 64
+    num_views: int = 2
+    max_text_tokens: int = 48
+    # toy backbone widths (the embedded one fixes its own: 384 text, 1280 image)
+    toy_text_dim: int = 64
+    toy_image_dim: int = 64
+    toy_patch: int = 16
+
+
+@dataclass
+class OptimConfig:
+    """The paper's recipe (Isaac-GR00T column of its training-settings table)."""
+
+    lr: float = 1e-4
+    schedule: str = "cosine"  # cosine | constant (warmup + constant, the pi0.5 recipe)
+    warmup_ratio: float = 0.05
+    warmup_steps: int = 0  # > 0 overrides warmup_ratio
+    weight_decay: float = 1e-5
+    betas: tuple[float, float] = (0.95, 0.999)
+    grad_clip: float = 1.0
+    steps: int = 50_000
+    batch_size: int = 64  # global
+    grad_accum: int = 1
+    seed: int = 42
+
+
+@dataclass
+class PolicyConfig:
+    preset: str = "gr00t"
+    variant: str = "univlat"
+    use_tactile: bool = True
+    state_dim: int = 46  # 29 joints + 14 hand placeholders + 3 projected gravity
+    action_dim: int = 64  # SONIC motion token
+    tactile: TactileConfig = field(default_factory=TactileConfig)
+    head: ActionHeadConfig = field(default_factory=ActionHeadConfig)
+    prediction: PredictionConfig = field(default_factory=PredictionConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def validate(self) -> PolicyConfig:
+        _expect("preset", self.preset, PRESETS)
+        _expect("variant", self.variant, VARIANTS)
+        _expect("prediction.context", self.prediction.context,
+                ("post_dit", "pre_dit", "multimodal_input"))
+        _expect("prediction.targets", self.prediction.targets, ("absolute", "delta"))
+        _expect("backbone.kind", self.backbone.kind, ("embedded", "toy"))
+        _expect("optim.schedule", self.optim.schedule, ("cosine", "constant"))
+        t, h = self.tactile, self.head
+        if len(t.region_names) != len(t.region_dims):
+            raise ConfigError(
+                f"tactile.region_names has {len(t.region_names)} entries but tactile.region_dims "
+                f"has {len(t.region_dims)}; expected one dimension per region"
+            )
+        for key, value, div in (
+            ("tactile.num_heads", t.num_heads, h.width),
+            ("tactile.temporal_heads", t.temporal_heads, t.temporal_dim),
+        ):
+            if div % value:
+                raise ConfigError(f"{key}={value} must divide the width {div}")
+        if self.state_dim > h.max_state_dim:
+            raise ConfigError(f"state_dim={self.state_dim} exceeds head.max_state_dim={h.max_state_dim}")
+        if self.action_dim > h.max_action_dim:
+            raise ConfigError(
+                f"action_dim={self.action_dim} exceeds head.max_action_dim={h.max_action_dim}"
+            )
+        if not 0 <= h.embodiment_id < h.num_embodiments:
+            raise ConfigError(
+                f"head.embodiment_id={h.embodiment_id} must be in [0, {h.num_embodiments})"
+            )
+        if self.prediction.modalities and not self.use_tactile and \
+                self.prediction.context != "multimodal_input":
+            raise ConfigError(
+                f"variant {self.variant!r}: tactile-anchored prediction needs use_tactile=True"
+            )
+        if not 0.0 < self.prediction.ema_decay < 1.0:
+            raise ConfigError(
+                f"prediction.ema_decay must be in (0, 1), got {self.prediction.ema_decay}"
+            )
+        return self
+
+    # -- serialisation -------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        return _build(cls, data, "").validate()
+
+    @classmethod
+    def load(cls, path: str | Path) -> PolicyConfig:
+        try:
+            data = json.loads(Path(path).read_text())
+        except json.JSONDecodeError as err:
+            raise ConfigError(f"{path}: not valid JSON ({err})") from err
+        return cls.from_dict(data)
+
+
+def _expect(key: str, value: Any, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{key}: expected one of {list(allowed)}, got {value!r}")
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected an object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{prefix or 'config'}: unknown key(s) {unknown}; expected a subset of {sorted(fields)}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        f = fields[name]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _build(type(default), value, f"{prefix}{name}.")
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+# -- presets ------------------------------------------------------------------------------------
+def _preset(name: str) -> PolicyConfig:
+    if name == "gr00t":
+        return PolicyConfig(preset="gr00t")
+    if name == "pi05":
+        return PolicyConfig(
+            preset="pi05",
+            tactile=TactileConfig(temporal_dim=1024, temporal_heads=8, temporal_ff_dim=2048),
+            head=ActionHeadConfig(
+                input_embedding_dim=1024, hidden_size=1024, num_layers=18, num_heads=16,
+                head_dim=64, output_dim=1024, vl_self_attention_layers=0,
+                alternate_vl_attention=False, num_inference_steps=10, max_state_dim=64,
+                max_action_dim=64, num_embodiments=1, embodiment_id=0,
+            ),
+            optim=OptimConfig(lr=5e-5, schedule="constant", warmup_steps=1000,
+                              weight_decay=1e-10),
+        )
+    if name == "tiny":
+        return PolicyConfig(
+            preset="tiny",
+            tactile=TactileConfig(region_hidden_dim=64, temporal_dim=64, temporal_heads=4,
+                                  temporal_ff_dim=128),
+            head=ActionHeadConfig(
+                input_embedding_dim=128, hidden_size=128, num_layers=4, num_heads=4, head_dim=32,
+                output_dim=128, backbone_embedding_dim=128, vl_self_attention_layers=0,
+                max_state_dim=64, max_action_dim=64, max_seq_len=64, num_embodiments=1,
+                embodiment_id=0, dropout=0.0,
+            ),
+            prediction=PredictionConfig(hidden_dim=128),
+            optim=OptimConfig(batch_size=32),
+        )
+    raise ConfigError(f"preset: expected one of {list(PRESETS)}, got {name!r}")
+
+
+def apply_variant(cfg: PolicyConfig, variant: str) -> PolicyConfig:
+    """Set the fields that define one of the paper's methods or ablations."""
+    _expect("variant", variant, VARIANTS)
+    cfg = dataclasses.replace(cfg, variant=variant, prediction=dataclasses.replace(cfg.prediction))
+    p, paper = cfg.prediction, PredictionConfig()
+    cfg.use_tactile = variant != "no_tactile"
+    if variant in ("no_tactile", "tactile_no_pred"):
+        p.lambda_tactile = p.lambda_proprio = p.lambda_visual = 0.0
+    elif variant == "tactile_pred":
+        p.lambda_tactile = p.lambda_tactile or paper.lambda_tactile
+        p.lambda_proprio = p.lambda_visual = 0.0
+    else:  # the full method and the three ablations of its predictive design
+        p.lambda_tactile = p.lambda_tactile or paper.lambda_tactile
+        p.lambda_proprio = p.lambda_proprio or paper.lambda_proprio
+        p.lambda_visual = p.lambda_visual or paper.lambda_visual
+        p.context = {"multimodal_input_pred": "multimodal_input",
+                     "pre_dit_tactile_pred": "pre_dit"}.get(variant, "post_dit")
+        p.targets = "delta" if variant == "delta_targets" else "absolute"
+    return cfg
+
+
+def make_config(preset: str = "gr00t", variant: str = "univlat", **overrides: Any) -> PolicyConfig:
+    """A preset with a variant applied; `overrides` set dotted fields, e.g. `head.num_layers=2`."""
+    cfg = apply_variant(_preset(preset), variant)
+    data = cfg.to_dict()
+    for dotted, value in overrides.items():
+        node = data
+        *parents, leaf = dotted.replace("__", ".").split(".")
+        for key in parents:
+            if key not in node or not isinstance(node[key], dict):
+                raise ConfigError(f"override {dotted!r}: {key!r} is not a config section")
+            node = node[key]
+        if leaf not in node:
+            raise ConfigError(f"override {dotted!r}: unknown key {leaf!r}; expected one of "
+                              f"{sorted(node)}")
+        node[leaf] = value
+    return PolicyConfig.from_dict(data)

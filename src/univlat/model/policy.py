@@ -1,0 +1,273 @@
+"""The Uni-VLaT policy: frozen VL backbone + tactile pathway + DiT flow-matching head, and (in
+training only) tactile-anchored future-latent prediction.
+
+Batch contract (one dict; tensors batch-first, already normalised; B = batch, K = futures):
+    instruction        list[str] (B)
+    images             (B, V, 3, H, W) uint8/float, or image_features (B, V, P, D) cached
+    image_mask         (B, V) bool, optional
+    state              (B, Ds)
+    tactile            (B, T=4, F)            preprocessed region features, frames t-3..t
+    tactile_history_is_pad (B, T) bool, optional (frames before the episode start)
+    action             (B, H=40, Da)          training only
+    action_is_pad      (B, H) bool            padded steps excluded from the loss
+    action_dim_mask    (B, Da) bool, optional valid action dimensions
+    tactile_future     (B, K, F), state_future (B, K, Ds)
+    visual_future_latent (B, K, Dv) cached, or images_future (B, K, V, 3, H, W)
+    future_is_pad      (B, K) bool            padded futures excluded from every latent loss
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from univlat.config import PolicyConfig
+from univlat.model.action_head import FlowMatchingActionHead
+from univlat.model.backbone import BackboneOutput, VisionLanguageBackbone, build_backbone
+from univlat.model.predictive import (
+    EMATeacher,
+    FuturePredictors,
+    collapse_monitors,
+    latent_loss,
+)
+from univlat.model.tactile import TactilePathway
+
+#: prefix of every module used only for training-time prediction (dropped at deployment)
+AUX_PREFIX = "tactile_aux."
+
+
+class TactileAux(nn.Module):
+    """Predictors + EMA teachers + (for the multimodal-input ablation) nothing else trainable."""
+
+    def __init__(self, cfg: PolicyConfig, head: FlowMatchingActionHead,
+                 tactile: TactilePathway | None, visual_dim: int) -> None:
+        super().__init__()
+        p, W = cfg.prediction, cfg.head.width
+        context_dim = {
+            "post_dit": cfg.head.output_dim,
+            "pre_dit": W,
+            "multimodal_input": (W if cfg.use_tactile else 0) + W + cfg.head.backbone_embedding_dim,
+        }[p.context]
+        dims = {"tactile": W, "proprio": W, "visual": visual_dim}
+        self.predictors = FuturePredictors(p, context_dim, {m: dims[m] for m in p.modalities})
+        if "tactile" in p.modalities:
+            assert tactile is not None
+            self.tactile_target = EMATeacher(tactile.spatial)
+        if "proprio" in p.modalities:
+            self.state_target = EMATeacher(head.state_encoder)
+
+
+class UniVLaTPolicy(nn.Module):
+    def __init__(self, cfg: PolicyConfig, inference_only: bool = False,
+                 backbone: VisionLanguageBackbone | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg.validate()
+        self.inference_only = inference_only
+        self.backbone = backbone or build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
+        self.action_head = FlowMatchingActionHead(cfg.head)
+        self.tactile = TactilePathway(cfg.tactile, cfg.head.width) if cfg.use_tactile else None
+        self.tactile_aux = None
+        if cfg.prediction.modalities and not inference_only:
+            self.tactile_aux = TactileAux(cfg, self.action_head, self.tactile,
+                                          self.backbone.visual_latent_dim)
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def _embodiment(self, B: int, device: torch.device) -> torch.Tensor:
+        return torch.full((B,), self.cfg.head.embodiment_id, dtype=torch.long, device=device)
+
+    def _pad_state(self, state: torch.Tensor) -> torch.Tensor:
+        if state.shape[-1] != self.cfg.state_dim:
+            raise ValueError(f"state: expected last dimension {self.cfg.state_dim}, got shape "
+                             f"{tuple(state.shape)}")
+        return F.pad(state.float(), (0, self.cfg.head.max_state_dim - state.shape[-1]))
+
+    def _prefix(self, batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
+        """Everything the trunk needs except the noisy actions; computed once per chunk."""
+        vlo: BackboneOutput = self.backbone(batch)
+        vl = self.action_head.process_vl(vlo.features, vlo.mask)
+        state = self._pad_state(batch["state"].to(device))
+        B = state.shape[0]
+        emb = self._embodiment(B, device)
+        state_tok = self.action_head.encode_state(state, emb)  # (B, 1, W)
+        parts = [state_tok]
+        tactile_tok = None
+        if self.tactile is not None:
+            if "tactile" not in batch:
+                raise KeyError(f"batch: variant {self.cfg.variant!r} needs 'tactile' (B, "
+                               f"{self.cfg.tactile.history}, {self.cfg.tactile.feature_dim})")
+            tactile = batch["tactile"].to(device).float()
+            hist_pad = batch.get("tactile_history_is_pad")
+            valid = None if hist_pad is None else ~hist_pad.to(device).bool()
+            tactile_tok = self.tactile(tactile, valid)  # (B, N, W)
+            parts.append(tactile_tok)
+        return {"vlo": vlo, "vl": vl, "state": state, "state_tok": state_tok, "emb": emb,
+                "tactile_tok": tactile_tok, "prefix": torch.cat(parts, dim=1)}
+
+    # -- training --------------------------------------------------------------------------------
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Losses (and detached monitors) for one batch; `loss` is what to backpropagate."""
+        device = self.action_head.position_embedding.weight.device
+        pre = self._prefix(batch, device)
+        H, Da, Dmax = self.cfg.head.action_horizon, self.cfg.action_dim, self.cfg.head.max_action_dim
+        action = batch["action"].to(device).float()
+        if action.shape[1:] != (H, Da):
+            raise ValueError(f"action: expected shape (B, {H}, {Da}), got {tuple(action.shape)}")
+        B = action.shape[0]
+        action = F.pad(action, (0, Dmax - Da))
+        noise = torch.randn_like(action)
+        t = self.action_head.sample_time(B, device)
+        x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * action
+        velocity, out = self.action_head.run_trunk(
+            x_t, t, pre["prefix"], pre["vl"], pre["vlo"].mask, pre["vlo"].image_mask, pre["emb"])
+        mask = self._action_loss_mask(batch, B, device)  # (B, H, Dmax)
+        se = (velocity - (action - noise)) ** 2
+        action_loss = (se * mask).sum() / mask.sum().clamp_min(1.0)
+        losses = {"loss_action": action_loss}
+        total = action_loss
+        if self.tactile_aux is not None:
+            pred_losses, monitors = self._prediction_losses(batch, pre, out)
+            for m, parts in pred_losses.items():
+                total = total + self.cfg.prediction.weight(m) * parts["total"]
+                losses[f"loss_{m}"] = parts["total"]
+                losses[f"loss_{m}_cos"] = parts["cos"]
+                losses[f"loss_{m}_mag"] = parts["mag"]
+            losses.update(monitors)
+        losses["loss"] = total
+        return losses
+
+    def _action_loss_mask(self, batch: dict, B: int, device: torch.device) -> torch.Tensor:
+        H, Da, Dmax = self.cfg.head.action_horizon, self.cfg.action_dim, self.cfg.head.max_action_dim
+        step_valid = torch.ones(B, H, dtype=torch.bool, device=device)
+        if "action_is_pad" in batch:
+            step_valid = ~batch["action_is_pad"].to(device).bool()
+        dim_valid = torch.zeros(B, Dmax, dtype=torch.bool, device=device)
+        dim_valid[:, :Da] = True
+        if "action_dim_mask" in batch:
+            dim_valid[:, :Da] &= batch["action_dim_mask"].to(device).bool()
+        return (step_valid[:, :, None] & dim_valid[:, None, :]).float()
+
+    def _context(self, pre: dict, out: torch.Tensor) -> torch.Tensor:
+        ctx = self.cfg.prediction.context
+        n = self.cfg.tactile.num_tokens if self.tactile is not None else 0
+        if ctx == "post_dit":
+            return out[:, 1 : 1 + n].mean(dim=1)  # c_t: mean of post-DiT tactile tokens
+        if ctx == "pre_dit":
+            return pre["tactile_tok"].mean(dim=1)
+        vlo = pre["vlo"]
+        w = vlo.mask.to(pre["vl"].dtype)[..., None]
+        vl_mean = (pre["vl"] * w).sum(1) / w.sum(1).clamp_min(1.0)
+        parts = [pre["state_tok"][:, 0], vl_mean]
+        if pre["tactile_tok"] is not None:
+            parts.insert(0, pre["tactile_tok"].mean(dim=1))
+        return torch.cat(parts, dim=-1)
+
+    def _targets(self, batch: dict, pre: dict, device: torch.device) -> dict[str, torch.Tensor]:
+        """Stop-gradient targets (B, K, D) per active modality; deltas from t when configured."""
+        aux, p = self.tactile_aux, self.cfg.prediction
+        targets: dict[str, torch.Tensor] = {}
+        delta = p.targets == "delta"
+        with torch.no_grad():
+            if "tactile" in p.modalities:
+                fut = batch["tactile_future"].to(device).float()  # (B, K, F)
+                targets["tactile"] = aux.tactile_target(fut).mean(dim=-2)  # mean of 8 tokens
+                if delta:
+                    now = aux.tactile_target(batch["tactile"][:, -1].to(device).float())
+                    targets["tactile"] = targets["tactile"] - now.mean(dim=-2)[:, None]
+            if "proprio" in p.modalities:
+                fut = self._pad_state(batch["state_future"].to(device))
+                z = aux.state_target(fut, pre["emb"])  # (B, K, W)
+                if delta:
+                    z = z - aux.state_target(pre["state"][:, None], pre["emb"])
+                targets["proprio"] = z
+            if "visual" in p.modalities:
+                z = self._future_visual_latents(batch, device)
+                if delta:
+                    z = z - pre["vlo"].visual_latent[:, None].float()
+                targets["visual"] = z
+        return targets
+
+    def _future_visual_latents(self, batch: dict, device: torch.device) -> torch.Tensor:
+        if "visual_future_latent" in batch:
+            return batch["visual_future_latent"].to(device).float()
+        if "images_future" not in batch:
+            raise KeyError("batch: visual prediction needs 'visual_future_latent' (B, K, Dv) or "
+                           "'images_future' (B, K, V, 3, H, W)")
+        imgs = batch["images_future"]
+        B, K = imgs.shape[:2]
+        feats = self.backbone.encode_images(imgs.flatten(0, 1)).to(device)
+        mask = batch.get("image_mask")
+        mask = (torch.ones(B, imgs.shape[2], dtype=torch.bool, device=device) if mask is None
+                else mask.to(device).bool())
+        mask = mask[:, None].expand(B, K, -1).flatten(0, 1)
+        return self.backbone.visual_latent(feats, mask).view(B, K, -1)
+
+    def _prediction_losses(self, batch: dict, pre: dict, out: torch.Tensor):
+        device = out.device
+        context = self._context(pre, out)
+        preds = self.tactile_aux.predictors(context)
+        targets = self._targets(batch, pre, device)
+        K = self.cfg.prediction.horizon
+        valid = torch.ones(context.shape[0], K, dtype=torch.bool, device=device)
+        if "future_is_pad" in batch:
+            valid = ~batch["future_is_pad"].to(device).bool()
+        losses = {m: latent_loss(preds[m].float(), targets[m], valid, self.cfg.prediction.beta)
+                  for m in preds}
+        monitors = collapse_monitors(context.detach(), "monitor/context")
+        for m in preds:
+            monitors.update(collapse_monitors(targets[m][valid], f"monitor/target_{m}"))
+            monitors.update(collapse_monitors(preds[m].detach()[valid], f"monitor/pred_{m}"))
+        return losses, monitors
+
+    @torch.no_grad()
+    def update_teachers(self) -> None:
+        """EMA step of the tactile and proprio teachers; call once per optimiser step."""
+        if self.tactile_aux is None:
+            return
+        decay = self.cfg.prediction.ema_decay
+        if hasattr(self.tactile_aux, "tactile_target"):
+            self.tactile_aux.tactile_target.update(self.tactile.spatial, decay)
+        if hasattr(self.tactile_aux, "state_target"):
+            self.tactile_aux.state_target.update(self.action_head.state_encoder, decay)
+
+    @torch.no_grad()
+    def teacher_distances(self) -> dict[str, torch.Tensor]:
+        d = {}
+        if self.tactile_aux is not None and hasattr(self.tactile_aux, "tactile_target"):
+            d["monitor/ema_dist_tactile"] = self.tactile_aux.tactile_target.distance(
+                self.tactile.spatial)
+        if self.tactile_aux is not None and hasattr(self.tactile_aux, "state_target"):
+            d["monitor/ema_dist_proprio"] = self.tactile_aux.state_target.distance(
+                self.action_head.state_encoder)
+        return d
+
+    # -- deployment ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_chunk(self, batch: dict, num_steps: int | None = None,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+        """Integrate the flow from noise: returns normalised actions (B, H, action_dim).
+
+        Touches only the backbone, tactile pathway and action head, never `tactile_aux`.
+        """
+        device = self.action_head.position_embedding.weight.device
+        pre = self._prefix(batch, device)
+        B = pre["state"].shape[0]
+        H, Dmax = self.cfg.head.action_horizon, self.cfg.head.max_action_dim
+        steps = num_steps or self.cfg.head.num_inference_steps
+        x = torch.randn(B, H, Dmax, device=device, generator=generator)
+        for i in range(steps):
+            t = torch.full((B,), i / steps, device=device)
+            v, _ = self.action_head.run_trunk(x, t, pre["prefix"], pre["vl"], pre["vlo"].mask,
+                                              pre["vlo"].image_mask, pre["emb"])
+            x = x + v / steps
+        return x[..., : self.cfg.action_dim]
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def checkpoint_state_dict(self, inference_only: bool = False) -> dict[str, torch.Tensor]:
+        """Everything but the frozen pretrained encoders (they come from their own packages or
+        base checkpoints); without `tactile_aux.` for a deployment export."""
+        frozen = tuple(f"backbone.{p}" for p in self.backbone.frozen_prefixes)
+        return {k: v for k, v in self.state_dict().items()
+                if not k.startswith(frozen) and not (inference_only and k.startswith(AUX_PREFIX))}
