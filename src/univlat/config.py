@@ -190,6 +190,11 @@ class PolicyConfig:
             raise ConfigError(
                 f"action_dim={self.action_dim} exceeds head.max_action_dim={h.max_action_dim}"
             )
+        if h.alternate_vl_attention and h.num_layers < 3:
+            raise ConfigError(
+                f"head.num_layers={h.num_layers} with head.alternate_vl_attention=true: the "
+                "image tokens are first attended by block 2, so at least 3 layers are needed"
+            )
         if not 0 <= h.embodiment_id < h.num_embodiments:
             raise ConfigError(
                 f"head.embodiment_id={h.embodiment_id} must be in [0, {h.num_embodiments})"

@@ -33,7 +33,6 @@ class FlowMatchingActionHead(nn.Module):
         self.vl_self_attention = (VLSelfAttention(cfg) if cfg.vl_self_attention_layers > 0
                                   else nn.Identity())
         self.model = DiT(cfg)
-        self._beta = torch.distributions.Beta(cfg.noise_beta_alpha, cfg.noise_beta_beta)
 
     # -- pieces the policy composes --------------------------------------------------------------
     def process_vl(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -48,7 +47,9 @@ class FlowMatchingActionHead(nn.Module):
         return self.state_encoder(x, embodiment)
 
     def sample_time(self, batch_size: int, device: torch.device) -> torch.Tensor:
-        u = self._beta.sample((batch_size,)).to(device)
+        beta = torch.distributions.Beta(torch.tensor(self.cfg.noise_beta_alpha),
+                                        torch.tensor(self.cfg.noise_beta_beta))
+        u = beta.sample((batch_size,)).to(device)
         return (1.0 - u) * self.cfg.noise_s  # (B,) in [0, s)
 
     def time_bucket(self, t: torch.Tensor) -> torch.Tensor:
@@ -56,8 +57,10 @@ class FlowMatchingActionHead(nn.Module):
 
     def run_trunk(self, noisy_actions: torch.Tensor, t: torch.Tensor, prefix: torch.Tensor,
                   vl: torch.Tensor, vl_mask: torch.Tensor, image_mask: torch.Tensor | None,
-                  embodiment: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """noisy_actions (B, H, Da), t (B,), prefix (B, L0, W) = [state, tactile...].
+                  embodiment: torch.Tensor, action_valid: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """noisy_actions (B, H, Da), t (B,), prefix (B, L0, W) = [state, tactile...],
+        action_valid (B, H) bool or None (padded steps are hidden from self-attention).
 
         Returns velocity (B, H, Da) and the full trunk output (B, L0 + H, output_dim).
         """
@@ -65,6 +68,11 @@ class FlowMatchingActionHead(nn.Module):
         act = self.action_encoder(noisy_actions, bucket, embodiment)
         H = act.shape[1]
         act = act + self.position_embedding.weight[:H][None]  # positions on action tokens only
-        out = self.model(torch.cat([prefix, act], dim=1), bucket, vl, vl_mask, image_mask)
+        token_mask = None
+        if action_valid is not None:
+            prefix_valid = torch.ones(prefix.shape[:2], dtype=torch.bool, device=prefix.device)
+            token_mask = torch.cat([prefix_valid, action_valid], dim=1)
+        out = self.model(torch.cat([prefix, act], dim=1), bucket, vl, vl_mask, image_mask,
+                         token_mask)
         velocity = self.action_decoder(out[:, -H:], embodiment)
         return velocity, out

@@ -33,8 +33,11 @@ class DiT(nn.Module):
         self.proj_out_2 = nn.Linear(width, cfg.output_dim)
 
     def forward(self, tokens: torch.Tensor, t_bucket: torch.Tensor, vl: torch.Tensor,
-                vl_mask: torch.Tensor, image_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """tokens (B, L, W), t_bucket (B,), vl (B, S, Dvl), vl_mask / image_mask (B, S) bool.
+                vl_mask: torch.Tensor, image_mask: torch.Tensor | None = None,
+                token_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """tokens (B, L, W), t_bucket (B,), vl (B, S, Dvl), vl_mask / image_mask (B, S) bool,
+        token_mask (B, L) bool: False tokens (padded action steps) are never attended to, so
+        they cannot leak into valid ones (GR00T N1.7's strict action padding).
 
         Returns (B, L, output_dim).
         """
@@ -45,7 +48,7 @@ class DiT(nn.Module):
             if block.is_cross:
                 x = block(x, temb, context=vl, key_mask=masks[(i // 2) % 2])
             else:
-                x = block(x, temb)
+                x = block(x, temb, key_mask=token_mask)
         shift, scale = self.proj_out_1(F.silu(temb)).chunk(2, dim=-1)  # GR00T order: shift first
         x = self.norm_out(x) * (1 + scale[:, None]) + shift[:, None]
         return self.proj_out_2(x)

@@ -105,8 +105,9 @@ class UniVLaTPolicy(nn.Module):
                 "tactile_tok": tactile_tok, "prefix": torch.cat(parts, dim=1)}
 
     # -- training --------------------------------------------------------------------------------
-    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        """Losses (and detached monitors) for one batch; `loss` is what to backpropagate."""
+    def forward(self, batch: dict, monitors: bool = False) -> dict[str, torch.Tensor]:
+        """Losses for one batch (`loss` is what to backpropagate); with `monitors`, also
+        detached collapse monitors of the context, predictions and targets."""
         device = self.action_head.position_embedding.weight.device
         pre = self._prefix(batch, device)
         H, Da, Dmax = self.cfg.head.action_horizon, self.cfg.action_dim, self.cfg.head.max_action_dim
@@ -114,29 +115,33 @@ class UniVLaTPolicy(nn.Module):
         if action.shape[1:] != (H, Da):
             raise ValueError(f"action: expected shape (B, {H}, {Da}), got {tuple(action.shape)}")
         B = action.shape[0]
-        action = F.pad(action, (0, Dmax - Da))
+        step_valid, dim_valid = self._action_masks(batch, B, device)  # (B, H), (B, Dmax)
+        mask = (step_valid[:, :, None] & dim_valid[:, None, :]).float()  # (B, H, Dmax)
+        # invalid dimensions become zeros, as GR00T pads unused dimensions
+        action = F.pad(action, (0, Dmax - Da)) * dim_valid[:, None, :]
         noise = torch.randn_like(action)
         t = self.action_head.sample_time(B, device)
         x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * action
         velocity, out = self.action_head.run_trunk(
-            x_t, t, pre["prefix"], pre["vl"], pre["vlo"].mask, pre["vlo"].image_mask, pre["emb"])
-        mask = self._action_loss_mask(batch, B, device)  # (B, H, Dmax)
+            x_t, t, pre["prefix"], pre["vl"], pre["vlo"].mask, pre["vlo"].image_mask, pre["emb"],
+            action_valid=step_valid)
         se = (velocity - (action - noise)) ** 2
         action_loss = (se * mask).sum() / mask.sum().clamp_min(1.0)
         losses = {"loss_action": action_loss}
         total = action_loss
         if self.tactile_aux is not None:
-            pred_losses, monitors = self._prediction_losses(batch, pre, out)
+            pred_losses, mons = self._prediction_losses(batch, pre, out, monitors)
             for m, parts in pred_losses.items():
                 total = total + self.cfg.prediction.weight(m) * parts["total"]
                 losses[f"loss_{m}"] = parts["total"]
                 losses[f"loss_{m}_cos"] = parts["cos"]
                 losses[f"loss_{m}_mag"] = parts["mag"]
-            losses.update(monitors)
+            losses.update(mons)
         losses["loss"] = total
         return losses
 
-    def _action_loss_mask(self, batch: dict, B: int, device: torch.device) -> torch.Tensor:
+    def _action_masks(self, batch: dict, B: int, device: torch.device
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
         H, Da, Dmax = self.cfg.head.action_horizon, self.cfg.action_dim, self.cfg.head.max_action_dim
         step_valid = torch.ones(B, H, dtype=torch.bool, device=device)
         if "action_is_pad" in batch:
@@ -145,7 +150,7 @@ class UniVLaTPolicy(nn.Module):
         dim_valid[:, :Da] = True
         if "action_dim_mask" in batch:
             dim_valid[:, :Da] &= batch["action_dim_mask"].to(device).bool()
-        return (step_valid[:, :, None] & dim_valid[:, None, :]).float()
+        return step_valid, dim_valid
 
     def _context(self, pre: dict, out: torch.Tensor) -> torch.Tensor:
         ctx = self.cfg.prediction.context
@@ -202,7 +207,7 @@ class UniVLaTPolicy(nn.Module):
         mask = mask[:, None].expand(B, K, -1).flatten(0, 1)
         return self.backbone.visual_latent(feats, mask).view(B, K, -1)
 
-    def _prediction_losses(self, batch: dict, pre: dict, out: torch.Tensor):
+    def _prediction_losses(self, batch: dict, pre: dict, out: torch.Tensor, monitors: bool):
         device = out.device
         context = self._context(pre, out)
         preds = self.tactile_aux.predictors(context)
@@ -213,11 +218,13 @@ class UniVLaTPolicy(nn.Module):
             valid = ~batch["future_is_pad"].to(device).bool()
         losses = {m: latent_loss(preds[m].float(), targets[m], valid, self.cfg.prediction.beta)
                   for m in preds}
-        monitors = collapse_monitors(context.detach(), "monitor/context")
-        for m in preds:
-            monitors.update(collapse_monitors(targets[m][valid], f"monitor/target_{m}"))
-            monitors.update(collapse_monitors(preds[m].detach()[valid], f"monitor/pred_{m}"))
-        return losses, monitors
+        mons: dict[str, torch.Tensor] = {}
+        if monitors:
+            mons.update(collapse_monitors(context.detach(), "monitor/context"))
+            for m in preds:
+                mons.update(collapse_monitors(targets[m][valid], f"monitor/target_{m}"))
+                mons.update(collapse_monitors(preds[m].detach()[valid], f"monitor/pred_{m}"))
+        return losses, mons
 
     @torch.no_grad()
     def update_teachers(self) -> None:

@@ -1,0 +1,159 @@
+"""The `univlat` command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from univlat.config import PRESETS, VARIANTS, ConfigError
+
+
+def _parse_overrides(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. head.num_layers=2")
+        key, raw = item.split("=", 1)
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw  # a bare string
+    return out
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from univlat.config import make_config
+    from univlat.data.normalize import Normalizer
+    from univlat.data.synthetic import make_backtap_episodes
+    from univlat.data.visual_cache import cache_visual_features
+    from univlat.data.windows import WindowDataset
+    from univlat.model.backbone import build_backbone
+    from univlat.train.trainer import RunSettings, train_policy
+
+    overrides = {"backbone.kind": args.backbone, **_parse_overrides(args.set)}
+    for key, value in (("optim.steps", args.steps), ("optim.batch_size", args.batch_size),
+                       ("optim.lr", args.lr), ("optim.grad_accum", args.grad_accum),
+                       ("optim.seed", args.seed)):
+        if value is not None:
+            overrides[key] = value
+    cfg = make_config(args.preset, args.variant, **overrides)
+    if args.data != "synthetic":
+        raise ConfigError(f"--data: only 'synthetic' is available in this version, got "
+                          f"{args.data!r}")
+    episodes = make_backtap_episodes(args.episodes, seed=cfg.optim.seed, frames=args.frames)
+    encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
+    cache_visual_features(episodes, encoder, progress=not args.quiet)
+    normalizer = Normalizer.fit(episodes)
+    dataset = WindowDataset(episodes, history=cfg.tactile.history, horizon=cfg.prediction.horizon,
+                            chunk=cfg.head.action_horizon, normalizer=normalizer)
+    run = RunSettings(out_dir=Path(args.out), log_every=args.log_every,
+                      save_every=args.save_every, num_workers=args.workers,
+                      precision=args.precision, resume=args.resume, progress=not args.quiet,
+                      tensorboard=not args.no_tensorboard)
+    _, last = train_policy(cfg, dataset, normalizer, run)
+    logging.getLogger("univlat").info("final metrics: %s", json.dumps(last))
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from univlat.demo import DemoSettings, format_table, run_demo, summarise
+
+    s = DemoSettings(out_dir=Path(args.out), variants=tuple(args.variants), preset=args.preset,
+                     backbone=args.backbone, train_episodes=args.episodes,
+                     eval_episodes=args.eval_episodes, steps=args.steps,
+                     batch_size=args.batch_size, lr=args.lr, progress=not args.quiet)
+    rows = run_demo(s)
+    print(format_table(rows))
+    print(summarise(rows))
+    print(f"results: {s.out_dir / 'results.md'}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from univlat.train.checkpoint import export_policy, latest_checkpoint
+
+    src = Path(args.checkpoint)
+    if not (src / "model.safetensors").is_file():
+        found = latest_checkpoint(src)
+        if found is None:
+            raise ConfigError(f"{src}: neither a checkpoint nor a run directory with one")
+        src = found
+    out = export_policy(src, args.out)
+    print(f"exported {src} -> {out} (inference only: no predictors, no EMA teachers)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="univlat", description=(
+        "Uni-VLaT: whole-body tactile adaptation of pretrained VLA policies."))
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="train variants on the synthetic back-tap task and compare",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    d.add_argument("--out", default="runs/demo", help="output directory")
+    d.add_argument("--variants", nargs="+", default=["no_tactile", "tactile_no_pred",
+                                                     "tactile_pred", "univlat"],
+                   choices=VARIANTS, metavar="VARIANT", help=f"any of {', '.join(VARIANTS)}")
+    d.add_argument("--preset", default="tiny", choices=PRESETS)
+    d.add_argument("--backbone", default="embedded", choices=["embedded", "toy"],
+                   help="embedded = pretrained MiniLM + EfficientNet-Lite0 shipped in packages")
+    d.add_argument("--episodes", type=int, default=24, help="training episodes (5 s each)")
+    d.add_argument("--eval-episodes", type=int, default=6, help="held-out episodes")
+    d.add_argument("--steps", type=int, default=600, help="optimiser steps per variant")
+    d.add_argument("--batch-size", type=int, default=32)
+    d.add_argument("--lr", type=float, default=3e-4, help="peak lr (the paper's is 1e-4 for "
+                   "50k steps; the short demo uses a higher one)")
+    d.add_argument("--quiet", action="store_true", help="no progress bars")
+    d.set_defaults(func=cmd_demo)
+
+    t = sub.add_parser("train", help="train one variant (the paper's recipe by default)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    t.add_argument("--preset", default="tiny", choices=PRESETS)
+    t.add_argument("--variant", default="univlat", choices=VARIANTS)
+    t.add_argument("--backbone", default="embedded", choices=["embedded", "toy"])
+    t.add_argument("--data", default="synthetic", help="data source")
+    t.add_argument("--episodes", type=int, default=24, help="synthetic episodes")
+    t.add_argument("--frames", type=int, default=250, help="frames per synthetic episode")
+    t.add_argument("--out", default="runs/train", help="run directory (checkpoints, metrics)")
+    t.add_argument("--steps", type=int, help="optimiser steps (recipe: 50000)")
+    t.add_argument("--batch-size", type=int, help="global batch size (recipe: 64)")
+    t.add_argument("--lr", type=float, help="peak learning rate (recipe: preset's)")
+    t.add_argument("--grad-accum", type=int, help="gradient accumulation steps")
+    t.add_argument("--seed", type=int, help="seed (recipe: 42)")
+    t.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"])
+    t.add_argument("--workers", type=int, default=0, help="data loader worker processes")
+    t.add_argument("--log-every", type=int, default=10)
+    t.add_argument("--save-every", type=int, default=1000)
+    t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    t.add_argument("--no-tensorboard", action="store_true")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config field, e.g. --set head.num_layers=2")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("export", help="write a deployment copy of a checkpoint")
+    e.add_argument("checkpoint", help="checkpoint directory or run directory")
+    e.add_argument("out", help="output directory")
+    e.set_defaults(func=cmd_export)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    for noisy in ("transformers", "accelerate", "huggingface_hub"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    try:
+        return args.func(args)
+    except (ConfigError, KeyError, ValueError, FileNotFoundError) as err:
+        print(f"univlat {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+"""Training windows over episodes: tactile history, K futures and the action chunk, with pad masks.
+
+For an anchor frame t of an episode of length T:
+    tactile history  t-3 .. t        index < 0 clamped to 0, flagged in tactile_history_is_pad
+    futures          t+1 .. t+K      index > T-1 clamped to T-1, flagged in future_is_pad
+    action chunk     t .. t+H-1      index > T-1 clamped to T-1, flagged in action_is_pad
+No index ever leaves its episode; padded positions are excluded from every loss.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from univlat.data.episodes import Episode
+from univlat.data.normalize import Normalizer
+
+
+class WindowDataset(Dataset):
+    def __init__(self, episodes: Sequence[Episode], history: int = 4, horizon: int = 4,
+                 chunk: int = 40, normalizer: Normalizer | None = None) -> None:
+        if not episodes:
+            raise ValueError("WindowDataset: no episodes given")
+        self.episodes = list(episodes)
+        self.history, self.horizon, self.chunk = history, horizon, chunk
+        self.normalizer = normalizer
+        lengths = np.array([len(e) for e in self.episodes])
+        self._ep = np.repeat(np.arange(len(self.episodes)), lengths)
+        self._t = np.concatenate([np.arange(n) for n in lengths])
+
+    def __len__(self) -> int:
+        return len(self._ep)
+
+    def anchor(self, index: int) -> tuple[int, int]:
+        return int(self._ep[index]), int(self._t[index])
+
+    def __getitem__(self, index: int) -> dict:
+        ep_i, t = self.anchor(index)
+        ep = self.episodes[ep_i]
+        T = len(ep)
+        hist = np.arange(t - self.history + 1, t + 1)
+        fut = np.arange(t + 1, t + 1 + self.horizon)
+        act = np.arange(t, t + self.chunk)
+        hist_c, fut_c, act_c = (np.clip(i, 0, T - 1) for i in (hist, fut, act))
+        norm = self.normalizer.normalize if self.normalizer else (lambda _k, x: x)
+        sample = {
+            "instruction": ep.instruction,
+            "state": torch.from_numpy(norm("state", ep.state[t]).astype(np.float32)),
+            "tactile": torch.from_numpy(norm("tactile", ep.tactile[hist_c]).astype(np.float32)),
+            "tactile_history_is_pad": torch.from_numpy(hist < 0),
+            "action": torch.from_numpy(norm("action", ep.action[act_c]).astype(np.float32)),
+            "action_is_pad": torch.from_numpy(act > T - 1),
+            "tactile_future": torch.from_numpy(
+                norm("tactile", ep.tactile[fut_c]).astype(np.float32)),
+            "state_future": torch.from_numpy(norm("state", ep.state[fut_c]).astype(np.float32)),
+            "future_is_pad": torch.from_numpy(fut > T - 1),
+        }
+        if ep.image_features is not None:
+            sample["image_features"] = torch.from_numpy(ep.image_features[t].astype(np.float32))
+        elif ep.images is not None:
+            sample["images"] = torch.from_numpy(ep.images[t]).permute(0, 3, 1, 2).contiguous()
+            sample["images_future"] = torch.from_numpy(ep.images[fut_c]).permute(0, 1, 4, 2, 3)
+        if ep.visual_latent is not None:
+            sample["visual_future_latent"] = torch.from_numpy(
+                ep.visual_latent[fut_c].astype(np.float32))
+        n_views = (ep.image_features if ep.image_features is not None else ep.images)
+        if n_views is not None:
+            sample["image_mask"] = torch.ones(n_views.shape[1], dtype=torch.bool)
+        return sample
+
+
+def collate_windows(samples: list[dict]) -> dict:
+    """Stack tensors; keep strings as lists."""
+    out = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        out[key] = torch.stack(values) if isinstance(values[0], torch.Tensor) else list(values)
+    return out

@@ -1,0 +1,59 @@
+"""Raw observation in, raw motion-token chunk out: the deployment-side use of a checkpoint.
+
+Builds the inference-only policy (no predictors, no EMA teachers) and applies the normalisation
+saved with the checkpoint, so a server needs nothing but the checkpoint directory.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from univlat.data.normalize import Normalizer
+from univlat.model.policy import UniVLaTPolicy
+
+
+class ChunkPredictor:
+    def __init__(self, policy: UniVLaTPolicy, normalizer: Normalizer | None) -> None:
+        self.policy = policy.eval()
+        self.normalizer = normalizer
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> ChunkPredictor:
+        from univlat.train.checkpoint import load_policy
+
+        return cls(*load_policy(path, inference_only=True, device=device))
+
+    def _norm(self, key: str, x: np.ndarray) -> np.ndarray:
+        return self.normalizer.normalize(key, x) if self.normalizer else x
+
+    def batch_from_observations(self, observations: list[dict]) -> dict:
+        """Each observation: instruction (str), state (Ds,), tactile (T, F) preprocessed, and
+        images (V, H, W, 3) uint8 or image_features (V, P, D); optional image_mask (V,)."""
+        batch: dict = {"instruction": [o["instruction"] for o in observations]}
+        batch["state"] = torch.from_numpy(np.stack(
+            [self._norm("state", np.asarray(o["state"], np.float32)) for o in observations]))
+        if self.policy.tactile is not None:
+            batch["tactile"] = torch.from_numpy(np.stack(
+                [self._norm("tactile", np.asarray(o["tactile"], np.float32))
+                 for o in observations]).astype(np.float32))
+        if "image_features" in observations[0]:
+            batch["image_features"] = torch.from_numpy(
+                np.stack([o["image_features"] for o in observations]).astype(np.float32))
+        else:
+            imgs = np.stack([o["images"] for o in observations])  # (B, V, H, W, 3)
+            batch["images"] = torch.from_numpy(imgs).permute(0, 1, 4, 2, 3)
+        if "image_mask" in observations[0]:
+            batch["image_mask"] = torch.from_numpy(
+                np.stack([o["image_mask"] for o in observations]).astype(bool))
+        return batch
+
+    def predict(self, observations: list[dict], generator: torch.Generator | None = None
+                ) -> np.ndarray:
+        """(B, H, action_dim) motion tokens in the robot's units."""
+        actions = self.policy.predict_chunk(self.batch_from_observations(observations),
+                                            generator=generator)
+        actions = actions.float().cpu().numpy()
+        return self.normalizer.unnormalize("action", actions) if self.normalizer else actions

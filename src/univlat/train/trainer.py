@@ -1,0 +1,204 @@
+"""The training loop, on accelerate: the same code runs on one CPU, several GPUs or nodes
+(`accelerate launch` / `torchrun`). Kept short enough to hold in one's head."""
+
+from __future__ import annotations
+
+import json
+import logging
+import random
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from accelerate import Accelerator
+from accelerate.utils import gather_object, set_seed
+from torch.utils.data import DataLoader
+from tqdm.auto import tqdm
+
+from univlat.config import PolicyConfig
+from univlat.data.normalize import Normalizer
+from univlat.data.windows import WindowDataset, collate_windows
+from univlat.model.backbone import VisionLanguageBackbone
+from univlat.model.policy import UniVLaTPolicy
+from univlat.train.checkpoint import (
+    STATE_DIR,
+    latest_checkpoint,
+    load_state,
+    read_trainer_state,
+    save_model_files,
+    write_atomically,
+    write_latest_pointer,
+)
+from univlat.train.metrics import MetricsWriter
+from univlat.train.schedule import StepBatchSampler, lr_factor
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunSettings:
+    """How to run (the recipe itself is `PolicyConfig.optim`)."""
+
+    out_dir: Path
+    log_every: int = 10
+    save_every: int = 1000
+    keep_last: int = 2
+    num_workers: int = 0
+    precision: str = "auto"  # auto (bf16 where the GPU has it) | bf16 | fp32
+    resume: bool = False
+    progress: bool = True
+    tensorboard: bool = True
+
+
+def _mixed_precision(precision: str) -> str:
+    if precision == "auto":
+        return "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "no"
+    if precision not in ("bf16", "fp32"):
+        raise ValueError(f"precision: expected auto, bf16 or fp32, got {precision!r}")
+    return "no" if precision == "fp32" else "bf16"
+
+
+def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normalizer | None,
+                 run: RunSettings, backbone: VisionLanguageBackbone | None = None
+                 ) -> tuple[UniVLaTPolicy, dict[str, float]]:
+    """Train (or resume) and return the unwrapped policy and the last logged metrics."""
+    opt_cfg = cfg.optim
+    accel = Accelerator(gradient_accumulation_steps=opt_cfg.grad_accum,
+                        mixed_precision=_mixed_precision(run.precision),
+                        cpu=not torch.cuda.is_available())
+    world, rank = accel.num_processes, accel.process_index
+    micro = opt_cfg.batch_size // (world * opt_cfg.grad_accum)
+    if micro * world * opt_cfg.grad_accum != opt_cfg.batch_size or micro < 1:
+        raise ValueError(f"optim.batch_size={opt_cfg.batch_size} must be a multiple of "
+                         f"processes ({world}) x grad_accum ({opt_cfg.grad_accum})")
+    set_seed(opt_cfg.seed)
+    model = UniVLaTPolicy(cfg, backbone=backbone)
+    optimizer = torch.optim.AdamW(model.trainable_parameters(), lr=opt_cfg.lr,
+                                  betas=tuple(opt_cfg.betas), weight_decay=opt_cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: lr_factor(s, opt_cfg, opt_cfg.steps))
+    out_dir = Path(run.out_dir)
+    start = 0
+    if run.resume:
+        ckpt = latest_checkpoint(out_dir)
+        if ckpt is None:
+            log.warning("--resume: no checkpoint in %s, starting from scratch", out_dir)
+        else:
+            start = _restore(ckpt, model, optimizer, scheduler, rank)
+            log.info("resumed from %s at step %d", ckpt, start)
+    model, optimizer = accel.prepare(model, optimizer)
+    policy: UniVLaTPolicy = accel.unwrap_model(model)
+
+    sampler = StepBatchSampler(len(dataset), micro, world, rank, opt_cfg.seed,
+                               start=start * opt_cfg.grad_accum)
+    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_windows,
+                        num_workers=run.num_workers, persistent_workers=run.num_workers > 0,
+                        generator=torch.Generator().manual_seed(opt_cfg.seed))  # not the global RNG
+    batches = iter(loader)
+    writer = MetricsWriter(out_dir, enabled=accel.is_main_process, tensorboard=run.tensorboard)
+    if accel.is_main_process:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        cfg.save(out_dir / "config.json")
+    bar = tqdm(range(start, opt_cfg.steps), initial=start, total=opt_cfg.steps,
+               disable=not (run.progress and accel.is_main_process), desc=f"train {cfg.variant}")
+    last: dict[str, float] = {}
+    model.train()
+    for step in bar:
+        log_now = (step + 1) % run.log_every == 0 or step + 1 == opt_cfg.steps
+        sums: dict[str, torch.Tensor] = {}
+        for micro_i in range(opt_cfg.grad_accum):
+            batch = next(batches)
+            with accel.accumulate(model), accel.autocast():
+                out = model(batch, monitors=log_now and micro_i == opt_cfg.grad_accum - 1)
+                accel.backward(out["loss"])
+                if accel.sync_gradients:
+                    grad_norm = accel.clip_grad_norm_(policy.trainable_parameters(),
+                                                      opt_cfg.grad_clip)
+                optimizer.step()
+                optimizer.zero_grad(set_to_none=True)
+            for k, v in out.items():
+                sums[k] = sums.get(k, 0.0) + v.detach().float() / (
+                    1 if k.startswith("monitor/") else opt_cfg.grad_accum)
+        scheduler.step()
+        policy.update_teachers()  # once per optimiser step, after it
+        if log_now:
+            sums.update(policy.teacher_distances())
+            sums["grad_norm"] = torch.as_tensor(grad_norm).float()
+            keys = sorted(sums)
+            values = accel.reduce(torch.stack([sums[k].to(accel.device) for k in keys]), "mean")
+            last = {k: float(v) for k, v in zip(keys, values.tolist(), strict=True)}
+            last["lr"] = scheduler.get_last_lr()[0]
+            writer.write(step + 1, last)
+            bar.set_postfix(loss=f"{last['loss']:.4f}", act=f"{last['loss_action']:.4f}")
+        if (step + 1) % run.save_every == 0 or step + 1 == opt_cfg.steps:
+            save_checkpoint(out_dir, step + 1, policy, optimizer, scheduler, normalizer, accel,
+                            run.keep_last)
+    writer.close()
+    accel.wait_for_everyone()
+    return policy, last
+
+
+def _rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "python": random.getstate(),
+             "numpy": np.random.get_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _jsonable_rng(state: dict) -> dict:
+    np_state = state["numpy"]
+    return {"python": [state["python"][0], list(state["python"][1]), state["python"][2]],
+            "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]]}
+
+
+def save_checkpoint(out_dir: Path, step: int, policy: UniVLaTPolicy, optimizer, scheduler,
+                    normalizer: Normalizer | None, accel: Accelerator, keep_last: int) -> Path:
+    rng_all = gather_object([_rng_state()])  # one entry per process
+    name = f"checkpoint-{step:07d}"
+    final = out_dir / name
+    if accel.is_main_process:
+        def fill(d: Path) -> None:
+            save_model_files(d, policy, normalizer)
+            s = d / STATE_DIR
+            s.mkdir()
+            torch.save(optimizer.state_dict(), s / "optimizer.pt")
+            torch.save(scheduler.state_dict(), s / "scheduler.pt")
+            for r, st in enumerate(rng_all):
+                torch.save({"torch": st["torch"], **({"cuda": st["cuda"]} if "cuda" in st else {})},
+                           s / f"rng_rank{r}.pt")
+                (s / f"rng_rank{r}.json").write_text(json.dumps(_jsonable_rng(st)))
+            (s / "trainer_state.json").write_text(json.dumps(
+                {"step": step, "world_size": len(rng_all), "variant": policy.cfg.variant}))
+        write_atomically(final, fill)
+        write_latest_pointer(out_dir, name)
+        old = sorted(out_dir.glob("checkpoint-*"))[:-keep_last] if keep_last > 0 else []
+        for p in old:
+            shutil.rmtree(p, ignore_errors=True)
+    accel.wait_for_everyone()
+    return final
+
+
+def _restore(ckpt: Path, model: UniVLaTPolicy, optimizer, scheduler, rank: int) -> int:
+    from safetensors.torch import load_file
+
+    state = read_trainer_state(ckpt)
+    load_state(model, load_file(str(ckpt / "model.safetensors")), str(ckpt))
+    s = ckpt / STATE_DIR
+    optimizer.load_state_dict(torch.load(s / "optimizer.pt", weights_only=True))
+    scheduler.load_state_dict(torch.load(s / "scheduler.pt", weights_only=True))
+    rng_file = s / f"rng_rank{rank}.pt"
+    if rng_file.is_file():
+        rng = torch.load(rng_file, weights_only=True)
+        torch.set_rng_state(rng["torch"])
+        if "cuda" in rng and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(rng["cuda"])
+        extra = json.loads((s / f"rng_rank{rank}.json").read_text())
+        random.setstate((extra["python"][0], tuple(extra["python"][1]), extra["python"][2]))
+        n = extra["numpy"]
+        np.random.set_state((n[0], np.array(n[1], dtype=np.uint32), *n[2:]))
+    else:
+        log.warning("%s: no RNG state for rank %d (world size changed?)", ckpt, rank)
+    return int(state["step"])

@@ -1,0 +1,52 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+from univlat.config import PolicyConfig, make_config
+from univlat.model.policy import UniVLaTPolicy
+
+torch.set_num_threads(2)
+
+
+def tiny_config(variant: str = "univlat", **overrides) -> PolicyConfig:
+    """The tiny preset on the toy backbone, shrunk further so tests run in milliseconds."""
+    base = {"backbone.kind": "toy", "head.dropout": 0.0}
+    base.update(overrides)
+    return make_config("tiny", variant, **base)
+
+
+def make_batch(cfg: PolicyConfig, B: int = 3, seed: int = 0, views: int = 2,
+               images_future: bool = False) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    K, T, F = cfg.prediction.horizon, cfg.tactile.history, cfg.tactile.feature_dim
+    H, Da, Ds = cfg.head.action_horizon, cfg.action_dim, cfg.state_dim
+    batch = {
+        "instruction": ["walk forward when touched on the back"] * B,
+        "images": torch.rand(B, views, 3, 32, 32, generator=g),
+        "image_mask": torch.ones(B, views, dtype=torch.bool),
+        "state": torch.randn(B, Ds, generator=g),
+        "tactile": torch.rand(B, T, F, generator=g),
+        "tactile_history_is_pad": torch.zeros(B, T, dtype=torch.bool),
+        "action": torch.rand(B, H, Da, generator=g) * 2 - 1,
+        "action_is_pad": torch.zeros(B, H, dtype=torch.bool),
+        "tactile_future": torch.rand(B, K, F, generator=g),
+        "state_future": torch.randn(B, K, Ds, generator=g),
+        "future_is_pad": torch.zeros(B, K, dtype=torch.bool),
+    }
+    if images_future:
+        batch["images_future"] = torch.rand(B, K, views, 3, 32, 32, generator=g)
+    else:
+        batch["visual_future_latent"] = torch.randn(B, K, cfg.backbone.toy_image_dim, generator=g)
+    return batch
+
+
+def seeded_loss(model: UniVLaTPolicy, batch: dict, key: str = "loss", seed: int = 1) -> float:
+    torch.manual_seed(seed)
+    return float(model(batch)[key].detach())
+
+
+@pytest.fixture
+def policy() -> UniVLaTPolicy:
+    torch.manual_seed(0)
+    return UniVLaTPolicy(tiny_config())

@@ -1,0 +1,132 @@
+from __future__ import annotations
+
+import re
+
+import pytest
+import torch
+
+from conftest import make_batch, tiny_config
+from univlat.config import make_config
+from univlat.model.layers import Attention
+from univlat.model.policy import UniVLaTPolicy
+from univlat.model.tactile import SpatialTactileEncoder, TemporalTactileEncoder
+
+
+def test_spatial_encoder_shapes_and_error():
+    cfg = tiny_config()
+    enc = SpatialTactileEncoder(cfg.tactile, 128)
+    x = torch.rand(2, 4, cfg.tactile.feature_dim)
+    assert enc(x).shape == (2, 4, 8, 128)
+    assert enc(x[:, 0]).shape == (2, 8, 128)
+    with pytest.raises(ValueError, match=r"expected last dimension 144"):
+        enc(torch.rand(2, 4, 100))
+
+
+def test_temporal_encoder_is_residual_on_the_current_frame():
+    cfg = tiny_config()
+    enc = TemporalTactileEncoder(cfg.tactile, 128)
+    s = torch.randn(2, 4, 8, 128)
+    assert enc(s).shape == (2, 8, 128)
+    with torch.no_grad():
+        enc.proj_out.weight.zero_()
+        enc.proj_out.bias.zero_()
+    torch.testing.assert_close(enc(s), s[:, -1])
+    with pytest.raises(ValueError, match="expected 4 frames"):
+        enc(torch.randn(2, 3, 8, 128))
+
+
+def test_policy_forward_and_chunk_shapes(policy):
+    cfg = policy.cfg
+    batch = make_batch(cfg)
+    out = policy(batch, monitors=True)
+    for key in ("loss", "loss_action", "loss_tactile_cos", "loss_proprio_mag", "loss_visual",
+                "monitor/context/rankme", "monitor/target_tactile/std"):
+        assert key in out and torch.isfinite(out[key]), key
+    chunk = policy.predict_chunk(batch)
+    assert chunk.shape == (3, 40, 64)
+
+
+def test_visual_targets_from_future_images_match_cached_latents():
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    model = UniVLaTPolicy(cfg)
+    batch = make_batch(cfg, images_future=True)
+    direct = model._future_visual_latents(batch, torch.device("cpu"))
+    feats = model.backbone.encode_images(batch["images_future"].flatten(0, 1))
+    expected = feats.mean(dim=2).mean(dim=1).view(3, 4, -1)  # patches, then views
+    torch.testing.assert_close(direct, expected)
+
+
+def test_attention_with_no_valid_key_returns_zero_not_nan():
+    attn = Attention(16, 2, 8)
+    x = torch.randn(2, 3, 16)
+    mask = torch.tensor([[True, False, True], [False, False, False]])
+    out = attn(x, key_mask=mask)
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out[1], attn.to_out[0].bias.expand(3, 16))
+
+
+# Documented shapes of the released GR00T N1.7 action head (see shared/notes/checkpoints.md).
+GR00T_SHAPES = {
+    "action_head.model.timestep_encoder.timestep_embedder.linear_1.weight": (1536, 256),
+    "action_head.model.timestep_encoder.timestep_embedder.linear_2.weight": (1536, 1536),
+    "action_head.model.transformer_blocks.0.norm1.linear.weight": (3072, 1536),
+    "action_head.model.transformer_blocks.0.attn1.to_q.weight": (1536, 1536),
+    "action_head.model.transformer_blocks.0.attn1.to_k.weight": (1536, 2048),
+    "action_head.model.transformer_blocks.1.attn1.to_k.weight": (1536, 1536),
+    "action_head.model.transformer_blocks.1.attn1.to_out.0.weight": (1536, 1536),
+    "action_head.model.transformer_blocks.0.ff.net.0.proj.weight": (6144, 1536),
+    "action_head.model.transformer_blocks.0.ff.net.2.weight": (1536, 6144),
+    "action_head.model.proj_out_1.weight": (3072, 1536),
+    "action_head.model.proj_out_2.weight": (1024, 1536),
+    "action_head.state_encoder.layer1.W": (32, 132, 1024),
+    "action_head.state_encoder.layer2.W": (32, 1024, 1536),
+    "action_head.action_encoder.W1.W": (32, 132, 1536),
+    "action_head.action_encoder.W2.W": (32, 3072, 1536),
+    "action_head.action_encoder.W3.b": (32, 1536),
+    "action_head.action_decoder.layer1.W": (32, 1024, 1024),
+    "action_head.action_decoder.layer2.W": (32, 1024, 132),
+    "action_head.vlln.weight": (2048,),
+    "action_head.vl_self_attention.transformer_blocks.3.norm3.weight": (2048,),
+    "action_head.vl_self_attention.transformer_blocks.0.attn1.to_q.weight": (2048, 2048),
+    "action_head.vl_self_attention.transformer_blocks.0.ff.net.0.proj.weight": (8192, 2048),
+    "action_head.position_embedding.weight": (1024, 1536),
+    # tactile pathway and predictors at the appendix widths
+    "tactile.spatial.region_mlps.0.0.weight": (512, 48),
+    "tactile.spatial.region_mlps.7.2.weight": (1536, 512),
+    "tactile.temporal.proj_in.weight": (512, 1536),
+    "tactile.temporal.proj_out.weight": (1536, 512),
+    "tactile.temporal.layers.0.ff.net.0.proj.weight": (1024, 512),
+    "tactile_aux.predictors.heads.tactile.0.weight": (512, 1024),
+    "tactile_aux.predictors.heads.tactile.2.weight": (4 * 1536, 512),
+    "tactile_aux.predictors.heads.proprio.2.weight": (4 * 1536, 512),
+    "tactile_aux.predictors.heads.visual.2.weight": (4 * 2048, 512),
+}
+
+
+def test_gr00t_preset_matches_released_key_names_and_shapes():
+    cfg = make_config("gr00t", "univlat", **{
+        "backbone.kind": "toy", "backbone.toy_image_dim": 2048, "backbone.toy_text_dim": 8})
+    with torch.device("meta"):
+        model = UniVLaTPolicy(cfg)
+    shapes = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    for key, shape in GR00T_SHAPES.items():
+        assert shapes.get(key) == shape, (key, shapes.get(key))
+    head = [k for k in shapes if k.startswith("action_head.")]
+    # Non-affine LayerNorms of the DiT carry no keys in the release; none here either.
+    assert not [k for k in head if re.search(r"model\.transformer_blocks\.\d+\.norm3|norm_out", k)]
+    assert sum(k.startswith("action_head.model.transformer_blocks.") for k in head) == 32 * 14
+
+
+def test_pi05_preset_runs_temporal_block_at_native_width():
+    cfg = make_config("pi05", "univlat", **{"backbone.kind": "toy",
+                                             "backbone.toy_image_dim": 2048})
+    with torch.device("meta"):
+        model = UniVLaTPolicy(cfg)
+    sd = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    assert "tactile.temporal.proj_in.weight" not in sd  # 1024 throughout, no projection
+    assert sd["tactile.spatial.region_mlps.0.2.weight"] == (1024, 512)
+    assert sd["tactile.temporal.layers.0.ff.net.0.proj.weight"] == (2048, 1024)
+    assert sd["tactile_aux.predictors.heads.tactile.2.weight"] == (4 * 1024, 512)
+    assert sd["tactile_aux.predictors.heads.visual.2.weight"] == (4 * 2048, 512)
+    assert cfg.head.num_inference_steps == 10
