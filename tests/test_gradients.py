@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import torch
-
 from conftest import make_batch, tiny_config
+
 from univlat.model.policy import UniVLaTPolicy
 
 
@@ -47,7 +47,7 @@ def test_each_predictive_loss_reaches_tactile_pathway_and_trunk_through_context(
 
 
 def test_targets_and_frozen_backbone_receive_no_gradient():
-    model, g = _backward("univlat", "loss")
+    model, _ = _backward("univlat", "loss")
     for prefix in ("tactile_aux.tactile_target.", "tactile_aux.state_target.",
                    "backbone.text_encoder.", "backbone.image_encoder."):
         params = [p for n, p in model.named_parameters() if n.startswith(prefix)]

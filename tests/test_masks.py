@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import torch
-
 from conftest import make_batch, seeded_loss, tiny_config
+
 from univlat.model.policy import UniVLaTPolicy
 
 

@@ -4,8 +4,8 @@ import re
 
 import pytest
 import torch
-
 from conftest import make_batch, tiny_config
+
 from univlat.config import make_config
 from univlat.model.layers import Attention
 from univlat.model.policy import UniVLaTPolicy
@@ -130,3 +130,17 @@ def test_pi05_preset_runs_temporal_block_at_native_width():
     assert sd["tactile_aux.predictors.heads.tactile.2.weight"] == (4 * 1024, 512)
     assert sd["tactile_aux.predictors.heads.visual.2.weight"] == (4 * 2048, 512)
     assert cfg.head.num_inference_steps == 10
+
+
+def test_cross_attention_kv_cache_gives_the_same_velocity(policy):
+    batch = make_batch(policy.cfg)
+    pre = policy._prefix(batch, torch.device("cpu"))
+    x = torch.randn(3, 40, 64)
+    args = (pre["prefix"], pre["vl"], pre["vlo"].mask, pre["vlo"].image_mask, pre["emb"])
+    cache: dict = {}
+    for t in (0.0, 0.5):
+        tt = torch.full((3,), t)
+        ref, _ = policy.action_head.run_trunk(x, tt, *args)
+        cached, _ = policy.action_head.run_trunk(x, tt, *args, kv_cache=cache)
+        torch.testing.assert_close(cached, ref)
+    assert sorted(cache) == [0, 2]  # one entry per cross-attention block

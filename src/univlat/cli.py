@@ -103,8 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="embedded = pretrained MiniLM + EfficientNet-Lite0 shipped in packages")
     d.add_argument("--episodes", type=int, default=24, help="training episodes (5 s each)")
     d.add_argument("--eval-episodes", type=int, default=6, help="held-out episodes")
-    d.add_argument("--steps", type=int, default=600, help="optimiser steps per variant")
-    d.add_argument("--batch-size", type=int, default=32)
+    d.add_argument("--steps", type=int, default=1200, help="optimiser steps per variant")
+    d.add_argument("--batch-size", type=int, default=16)
     d.add_argument("--lr", type=float, default=3e-4, help="peak lr (the paper's is 1e-4 for "
                    "50k steps; the short demo uses a higher one)")
     d.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -145,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
     for noisy in ("transformers", "accelerate", "huggingface_hub"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     try:

@@ -185,7 +185,8 @@ class PolicyConfig:
             if div % value:
                 raise ConfigError(f"{key}={value} must divide the width {div}")
         if self.state_dim > h.max_state_dim:
-            raise ConfigError(f"state_dim={self.state_dim} exceeds head.max_state_dim={h.max_state_dim}")
+            raise ConfigError(
+                f"state_dim={self.state_dim} exceeds head.max_state_dim={h.max_state_dim}")
         if self.action_dim > h.max_action_dim:
             raise ConfigError(
                 f"action_dim={self.action_dim} exceeds head.max_action_dim={h.max_action_dim}"
@@ -277,8 +278,10 @@ def _preset(name: str) -> PolicyConfig:
     if name == "tiny":
         return PolicyConfig(
             preset="tiny",
+            # the tiny trunk is trained from scratch: no pretrained behaviour for a small gate
+            # to protect, so the tactile tokens enter at full scale
             tactile=TactileConfig(region_hidden_dim=64, temporal_dim=64, temporal_heads=4,
-                                  temporal_ff_dim=128),
+                                  temporal_ff_dim=128, gate_init=1.0),
             head=ActionHeadConfig(
                 input_embedding_dim=128, hidden_size=128, num_layers=4, num_heads=4, head_dim=32,
                 output_dim=128, backbone_embedding_dim=128, vl_self_attention_layers=0,

@@ -37,8 +37,8 @@ class DemoSettings:
     train_episodes: int = 24
     eval_episodes: int = 6
     frames: int = 250
-    steps: int = 600
-    batch_size: int = 32
+    steps: int = 1200
+    batch_size: int = 16
     lr: float = 3e-4
     eval_stride: int = 5
     seed: int = 42
@@ -113,8 +113,9 @@ def format_table(rows: list[dict]) -> str:
     lines = ["| variant | held-out action MSE | touch-instruction accuracy | majority rate | "
              "train s |", "|---|---:|---:|---:|---:|"]
     for r in rows:
-        lines.append(f"| {r['variant']} | {r['action_mse']:.4f} | {100 * r['instruction_acc']:.1f} % "
-                     f"| {100 * r['majority_rate']:.1f} % | {r['train_seconds']:.0f} |")
+        lines.append(f"| {r['variant']} | {r['action_mse']:.4f} "
+                     f"| {100 * r['instruction_acc']:.1f} % | {100 * r['majority_rate']:.1f} % "
+                     f"| {r['train_seconds']:.0f} |")
     return "\n".join(lines)
 
 

@@ -1,4 +1,5 @@
-"""Flow-matching action head with GR00T's module names; tactile tokens sit between state and actions.
+"""Flow-matching action head with GR00T's module names; tactile tokens sit between state and
+action tokens.
 
 Time convention (GR00T's, kept so released weights stay meaningful): t = 1 is data,
 x_t = (1 - t) * noise + t * action, velocity target = action - noise, t = (1 - u) * s with
@@ -20,7 +21,7 @@ class FlowMatchingActionHead(nn.Module):
         super().__init__()
         self.cfg = cfg
         W = cfg.width
-        if W != cfg.input_embedding_dim:
+        if cfg.input_embedding_dim != W:
             raise ValueError(f"head.num_heads x head.head_dim = {W} must equal "
                              f"head.input_embedding_dim = {cfg.input_embedding_dim}")
         E = cfg.num_embodiments
@@ -57,8 +58,8 @@ class FlowMatchingActionHead(nn.Module):
 
     def run_trunk(self, noisy_actions: torch.Tensor, t: torch.Tensor, prefix: torch.Tensor,
                   vl: torch.Tensor, vl_mask: torch.Tensor, image_mask: torch.Tensor | None,
-                  embodiment: torch.Tensor, action_valid: torch.Tensor | None = None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+                  embodiment: torch.Tensor, action_valid: torch.Tensor | None = None,
+                  kv_cache: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """noisy_actions (B, H, Da), t (B,), prefix (B, L0, W) = [state, tactile...],
         action_valid (B, H) bool or None (padded steps are hidden from self-attention).
 
@@ -73,6 +74,6 @@ class FlowMatchingActionHead(nn.Module):
             prefix_valid = torch.ones(prefix.shape[:2], dtype=torch.bool, device=prefix.device)
             token_mask = torch.cat([prefix_valid, action_valid], dim=1)
         out = self.model(torch.cat([prefix, act], dim=1), bucket, vl, vl_mask, image_mask,
-                         token_mask)
+                         token_mask, kv_cache)
         velocity = self.action_decoder(out[:, -H:], embodiment)
         return velocity, out

@@ -87,7 +87,8 @@ class VisionLanguageBackbone(nn.Module):
 
     @torch.no_grad()
     def encode_images(self, images: torch.Tensor) -> torch.Tensor:
-        """Frozen patch features: images (B, V, 3, H, W), uint8 or float in [0, 1] -> (B, V, P, D)."""
+        """Frozen patch features: images (B, V, 3, H, W), uint8 or float in [0, 1]
+        -> (B, V, P, D)."""
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images: expected shape (B, V, 3, H, W), got {tuple(images.shape)}")
         if images.dtype == torch.uint8:
@@ -117,7 +118,7 @@ class VisionLanguageBackbone(nn.Module):
             raise ValueError(f"image_features: expected last dimension {self.image_dim}, "
                              f"got shape {tuple(img.shape)}")
         B, V, P, _ = img.shape
-        if V > self.view_embedding.shape[0]:
+        if self.view_embedding.shape[0] < V:
             raise ValueError(f"images: backbone.num_views={self.view_embedding.shape[0]}, "
                              f"got {V} views")
         device = self.text_proj.weight.device

@@ -1,4 +1,5 @@
-"""The DiT trunk: blocks alternate cross-attention to VL features (even) and self-attention (odd)."""
+"""The DiT trunk: blocks alternate cross-attention to VL features (even index) and
+self-attention (odd index)."""
 
 from __future__ import annotations
 
@@ -34,10 +35,14 @@ class DiT(nn.Module):
 
     def forward(self, tokens: torch.Tensor, t_bucket: torch.Tensor, vl: torch.Tensor,
                 vl_mask: torch.Tensor, image_mask: torch.Tensor | None = None,
-                token_mask: torch.Tensor | None = None) -> torch.Tensor:
+                token_mask: torch.Tensor | None = None, kv_cache: dict | None = None
+                ) -> torch.Tensor:
         """tokens (B, L, W), t_bucket (B,), vl (B, S, Dvl), vl_mask / image_mask (B, S) bool,
         token_mask (B, L) bool: False tokens (padded action steps) are never attended to, so
         they cannot leak into valid ones (GR00T N1.7's strict action padding).
+
+        kv_cache: a dict kept across the denoising steps of one chunk; VL keys and values are
+        projected once instead of once per step (the VL features do not change).
 
         Returns (B, L, output_dim).
         """
@@ -46,7 +51,12 @@ class DiT(nn.Module):
         x = tokens
         for i, block in enumerate(self.transformer_blocks):
             if block.is_cross:
-                x = block(x, temb, context=vl, key_mask=masks[(i // 2) % 2])
+                kv = None
+                if kv_cache is not None:
+                    if i not in kv_cache:
+                        kv_cache[i] = block.attn1.project_kv(vl)
+                    kv = kv_cache[i]
+                x = block(x, temb, context=vl, key_mask=masks[(i // 2) % 2], kv=kv)
             else:
                 x = block(x, temb, key_mask=token_mask)
         shift, scale = self.proj_out_1(F.silu(temb)).chunk(2, dim=-1)  # GR00T order: shift first

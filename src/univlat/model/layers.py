@@ -26,15 +26,21 @@ class Attention(nn.Module):
         self.to_v = nn.Linear(kv_dim or dim, inner)
         self.to_out = nn.ModuleList([nn.Linear(inner, dim), nn.Dropout(dropout)])
 
+    def project_kv(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values (B, heads, S, head_dim); cacheable when the context is fixed."""
+        B, S, _ = context.shape
+        k = self.to_k(context).view(B, S, self.heads, self.head_dim).transpose(1, 2)
+        v = self.to_v(context).view(B, S, self.heads, self.head_dim).transpose(1, 2)
+        return k, v
+
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
-                key_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """x (B, L, D); context (B, S, Dkv) or None; key_mask (B, S) bool, True = attend."""
-        ctx = x if context is None else context
+                key_mask: torch.Tensor | None = None,
+                kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """x (B, L, D); context (B, S, Dkv) or None (self-attention); key_mask (B, S) bool,
+        True = attend; kv: precomputed `project_kv(context)`."""
         B, L, _ = x.shape
-        S = ctx.shape[1]
         q = self.to_q(x).view(B, L, self.heads, self.head_dim).transpose(1, 2)
-        k = self.to_k(ctx).view(B, S, self.heads, self.head_dim).transpose(1, 2)
-        v = self.to_v(ctx).view(B, S, self.heads, self.head_dim).transpose(1, 2)
+        k, v = kv if kv is not None else self.project_kv(x if context is None else context)
         attn_mask, empty = None, None
         if key_mask is not None:
             # A row with no valid key would give NaN; let it attend everywhere, then zero it.
@@ -94,15 +100,16 @@ class TransformerBlock(nn.Module):
         self.ff = GeluFeedForward(dim, inner_dim=ff_dim, dropout=dropout)
 
     def forward(self, x: torch.Tensor, temb: torch.Tensor | None = None,
-                context: torch.Tensor | None = None,
-                key_mask: torch.Tensor | None = None) -> torch.Tensor:
+                context: torch.Tensor | None = None, key_mask: torch.Tensor | None = None,
+                kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         h = self.norm1(x, temb) if self.ada_norm else self.norm1(x)
-        x = x + self.attn_dropout(self.attn1(h, context=context, key_mask=key_mask))
+        x = x + self.attn_dropout(self.attn1(h, context=context, key_mask=key_mask, kv=kv))
         return x + self.ff(self.norm3(x))
 
 
 def diffusion_timestep_features(t: torch.Tensor, dim: int = 256) -> torch.Tensor:
-    """diffusers `Timesteps(dim, flip_sin_to_cos=True, downscale_freq_shift=1)`: (B,) -> (B, dim)."""
+    """As diffusers' `Timesteps(dim, flip_sin_to_cos=True, downscale_freq_shift=1)`:
+    (B,) -> (B, dim)."""
     half = dim // 2
     exponent = -math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=t.device)
     freqs = torch.exp(exponent / (half - 1))
@@ -145,6 +152,9 @@ class CategorySpecificLinear(nn.Module):
 
     def forward(self, x: torch.Tensor, cat_ids: torch.Tensor) -> torch.Tensor:
         """x (B, T, in), cat_ids (B,) -> (B, T, out)."""
+        if bool((cat_ids == cat_ids[0]).all()):  # one embodiment per batch: plain matmul, and a
+            k = int(cat_ids[0])  # backward without the slow scatter of a gathered weight
+            return x @ self.W[k] + self.b[k]
         return torch.bmm(x, self.W[cat_ids]) + self.b[cat_ids][:, None]
 
 

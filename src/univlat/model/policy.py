@@ -110,7 +110,8 @@ class UniVLaTPolicy(nn.Module):
         detached collapse monitors of the context, predictions and targets."""
         device = self.action_head.position_embedding.weight.device
         pre = self._prefix(batch, device)
-        H, Da, Dmax = self.cfg.head.action_horizon, self.cfg.action_dim, self.cfg.head.max_action_dim
+        H, Da = self.cfg.head.action_horizon, self.cfg.action_dim
+        Dmax = self.cfg.head.max_action_dim
         action = batch["action"].to(device).float()
         if action.shape[1:] != (H, Da):
             raise ValueError(f"action: expected shape (B, {H}, {Da}), got {tuple(action.shape)}")
@@ -142,7 +143,8 @@ class UniVLaTPolicy(nn.Module):
 
     def _action_masks(self, batch: dict, B: int, device: torch.device
                       ) -> tuple[torch.Tensor, torch.Tensor]:
-        H, Da, Dmax = self.cfg.head.action_horizon, self.cfg.action_dim, self.cfg.head.max_action_dim
+        H, Da = self.cfg.head.action_horizon, self.cfg.action_dim
+        Dmax = self.cfg.head.max_action_dim
         step_valid = torch.ones(B, H, dtype=torch.bool, device=device)
         if "action_is_pad" in batch:
             step_valid = ~batch["action_is_pad"].to(device).bool()
@@ -262,10 +264,12 @@ class UniVLaTPolicy(nn.Module):
         H, Dmax = self.cfg.head.action_horizon, self.cfg.head.max_action_dim
         steps = num_steps or self.cfg.head.num_inference_steps
         x = torch.randn(B, H, Dmax, device=device, generator=generator)
+        kv_cache: dict = {}  # VL keys/values of every cross-attention block, for this chunk
         for i in range(steps):
             t = torch.full((B,), i / steps, device=device)
             v, _ = self.action_head.run_trunk(x, t, pre["prefix"], pre["vl"], pre["vlo"].mask,
-                                              pre["vlo"].image_mask, pre["emb"])
+                                              pre["vlo"].image_mask, pre["emb"],
+                                              kv_cache=kv_cache)
             x = x + v / steps
         return x[..., : self.cfg.action_dim]
 

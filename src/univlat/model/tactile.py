@@ -1,4 +1,5 @@
-"""The tactile pathway: region MLPs -> learned-query cross-attention -> temporal transformer -> gate."""
+"""The tactile pathway: region MLPs -> learned-query cross-attention -> temporal transformer
+-> gate."""
 
 from __future__ import annotations
 
@@ -60,7 +61,7 @@ class TemporalTactileEncoder(nn.Module):
                 ) -> torch.Tensor:
         """spatial (B, T, N, W); history_valid (B, T) bool (False = frame before the episode)."""
         B, T, N, W = spatial.shape
-        if T != self.time_embedding.shape[0]:
+        if self.time_embedding.shape[0] != T:
             raise ValueError(f"tactile history: expected {self.time_embedding.shape[0]} frames, "
                              f"got {T}")
         x = spatial.permute(0, 2, 1, 3).reshape(B * N, T, W)  # one sequence per token index

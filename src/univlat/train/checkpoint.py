@@ -99,8 +99,9 @@ def load_state(model: UniVLaTPolicy, state: dict[str, torch.Tensor], source: str
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     if missing or unexpected:
-        raise CheckpointError(f"{source}: missing keys {missing[:8]}{'...' if len(missing) > 8 else ''}"
-                              f", unexpected keys {unexpected[:8]}")
+        more = "..." if len(missing) > 8 else ""
+        raise CheckpointError(f"{source}: missing keys {missing[:8]}{more}, "
+                              f"unexpected keys {unexpected[:8]}")
     for k, v in state.items():
         if v.shape != expected[k].shape:
             raise CheckpointError(f"{source}: {k} has shape {tuple(v.shape)}, the model expects "

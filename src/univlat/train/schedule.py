@@ -1,4 +1,5 @@
-"""Learning-rate schedules of the paper: cosine with 5 % warmup (GR00T), warmup + constant (pi0.5)."""
+"""Learning-rate schedules of the paper (cosine with 5 % warmup for GR00T, warmup + constant for
+pi0.5) and the resumable batch sampler."""
 
 from __future__ import annotations
 
