@@ -6,7 +6,7 @@ no_tactile, and chunk-prediction latency with and without the tactile pathway. V
 interleaved round by round so machine noise hits them alike; ratios use the fastest of the
 rounds (the least disturbed run; noise only ever adds time), medians are printed beside them.
 
-    python benchmarks/bench_policy.py [--layers 4] [--batch 4] [--rounds 7]
+    python benchmarks/bench_policy.py [--layers 4] [--deploy-layers 32] [--batch 4] [--rounds 7]
 """
 
 from __future__ import annotations
@@ -52,7 +52,9 @@ def build(variant: str, layers: int, inference_only: bool = False) -> UniVLaTPol
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--layers", type=int, default=4, help="DiT layers (released: 32)")
+    ap.add_argument("--layers", type=int, default=4, help="DiT layers for training steps")
+    ap.add_argument("--deploy-layers", type=int, default=32,
+                    help="DiT layers for chunk prediction (the released N1.7 depth is 32)")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--views", type=int, default=2)
     ap.add_argument("--patches", type=int, default=64, help="VL image tokens per view")
@@ -67,7 +69,7 @@ def main() -> None:
         model = build(v, args.layers).train()
         opt = torch.optim.AdamW(model.trainable_parameters(), lr=1e-4)
         train[v] = (model, opt, make_batch(model.cfg, args.batch, args.views, args.patches))
-    deploy = {v: build(v, args.layers, inference_only=True).eval()
+    deploy = {v: build(v, args.deploy_layers, inference_only=True).eval()
               for v in ("no_tactile", "tactile_no_pred")}
     deploy_batch = {v: make_batch(m.cfg, 1, args.views, args.patches) for v, m in deploy.items()}
 
@@ -111,7 +113,8 @@ def main() -> None:
     print(f"  univlat / tactile_no_pred = {med['univlat'] / med['tactile_no_pred']:.3f}  "
           "(goal <= 1.05)")
     print(f"  tactile_no_pred / no_tactile = {med['tactile_no_pred'] / med['no_tactile']:.3f}")
-    print("chunk prediction, batch 1, 4 Euler steps, fastest (s):",
+    print(f"chunk prediction, {args.deploy_layers} DiT layers, batch 1, 4 Euler steps, "
+          "fastest (s):",
           {v: round(t, 4) for v, t in cmed.items()}, "median:", scmed)
     print(f"  with tactile / without = {cmed['tactile_no_pred'] / cmed['no_tactile']:.3f}  "
           "(goal <= 1.05)")

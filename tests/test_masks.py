@@ -81,3 +81,19 @@ def test_no_tactile_policy_ignores_touch_entirely():
     assert seeded_loss(model, batch) == ref
     del batch["tactile"]
     assert seeded_loss(model, batch) == ref
+
+
+def test_missing_keys_and_non_finite_inputs_are_named():
+    import pytest
+
+    model = _model("univlat")
+    batch = make_batch(model.cfg)
+    del batch["tactile_future"], batch["images"]
+    with pytest.raises(KeyError, match=r"needs \['images\|image_features', 'tactile_future'\]"):
+        model(batch)
+    batch = make_batch(model.cfg)
+    batch["state"][0, 3] = float("nan")
+    with pytest.raises(ValueError, match=r"batch\['state'\]: contains NaN"):
+        model.predict_chunk(batch)
+    with pytest.raises(ValueError, match=r"state: expected last dimension 46"):
+        model.predict_chunk({**make_batch(model.cfg), "state": torch.zeros(3, 40)})

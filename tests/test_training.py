@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from conftest import tiny_config
 
 from univlat.config import OptimConfig
@@ -155,3 +156,16 @@ def test_demo_touch_is_necessary_and_sufficient(tmp_path):
     assert by["tactile_no_pred"]["instruction_acc"] >= 0.9
     assert by["tactile_no_pred"]["action_mse"] < by["no_tactile"]["action_mse"]
     assert (tmp_path / "results.md").read_text().count("|") > 10
+
+
+def test_gradient_accumulation_steps_the_optimiser_once_per_step(tmp_path):
+    ds, norm = _dataset()
+    cfg = tiny_config("univlat", **{"optim.steps": 3, "optim.batch_size": 8,
+                                    "optim.grad_accum": 2})
+    train_policy(cfg, ds, norm, RunSettings(out_dir=tmp_path, log_every=1, progress=False,
+                                            tensorboard=False))
+    opt = torch.load(tmp_path / "checkpoint-0000003" / "training_state" / "optimizer.pt",
+                     weights_only=True)
+    steps = {float(s["step"]) for s in opt["state"].values()}
+    assert steps == {3.0}  # 6 micro-batches, 3 optimiser steps
+    assert sorted(_losses(tmp_path)) == [1, 2, 3]

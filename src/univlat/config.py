@@ -289,7 +289,6 @@ def _preset(name: str) -> PolicyConfig:
                 embodiment_id=0, dropout=0.0,
             ),
             prediction=PredictionConfig(hidden_dim=128),
-            optim=OptimConfig(batch_size=32),
         )
     raise ConfigError(f"preset: expected one of {list(PRESETS)}, got {name!r}")
 

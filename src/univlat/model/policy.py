@@ -82,6 +82,28 @@ class UniVLaTPolicy(nn.Module):
                              f"{tuple(state.shape)}")
         return F.pad(state.float(), (0, self.cfg.head.max_state_dim - state.shape[-1]))
 
+    def required_keys(self, training: bool) -> list[str]:
+        """Batch keys this variant reads ('a|b' = either)."""
+        keys = ["instruction", "state", "images|image_features"]
+        if self.tactile is not None:
+            keys.append("tactile")
+        if training:
+            keys.append("action")
+            mods = self.cfg.prediction.modalities if self.tactile_aux is not None else ()
+            keys += [{"tactile": "tactile_future", "proprio": "state_future",
+                      "visual": "visual_future_latent|images_future"}[m] for m in mods]
+        return keys
+
+    def _check_batch(self, batch: dict, training: bool) -> None:
+        missing = [k for k in self.required_keys(training)
+                   if not any(alt in batch for alt in k.split("|"))]
+        if missing:
+            raise KeyError(f"batch: variant {self.cfg.variant!r} needs {missing}; got keys "
+                           f"{sorted(batch)} (see univlat.model.policy for shapes)")
+        for key in ("state", "tactile"):
+            if key in batch and not bool(torch.isfinite(batch[key]).all()):
+                raise ValueError(f"batch[{key!r}]: contains NaN or Inf")
+
     def _prefix(self, batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
         """Everything the trunk needs except the noisy actions; computed once per chunk."""
         vlo: BackboneOutput = self.backbone(batch)
@@ -93,9 +115,6 @@ class UniVLaTPolicy(nn.Module):
         parts = [state_tok]
         tactile_tok = None
         if self.tactile is not None:
-            if "tactile" not in batch:
-                raise KeyError(f"batch: variant {self.cfg.variant!r} needs 'tactile' (B, "
-                               f"{self.cfg.tactile.history}, {self.cfg.tactile.feature_dim})")
             tactile = batch["tactile"].to(device).float()
             hist_pad = batch.get("tactile_history_is_pad")
             valid = None if hist_pad is None else ~hist_pad.to(device).bool()
@@ -108,6 +127,7 @@ class UniVLaTPolicy(nn.Module):
     def forward(self, batch: dict, monitors: bool = False) -> dict[str, torch.Tensor]:
         """Losses for one batch (`loss` is what to backpropagate); with `monitors`, also
         detached collapse monitors of the context, predictions and targets."""
+        self._check_batch(batch, training=True)
         device = self.action_head.position_embedding.weight.device
         pre = self._prefix(batch, device)
         H, Da = self.cfg.head.action_horizon, self.cfg.action_dim
@@ -240,6 +260,17 @@ class UniVLaTPolicy(nn.Module):
             self.tactile_aux.state_target.update(self.action_head.state_encoder, decay)
 
     @torch.no_grad()
+    def reset_teachers(self) -> None:
+        """Make each EMA teacher an exact copy of its online encoder (after loading weights)."""
+        if self.tactile_aux is None:
+            return
+        if hasattr(self.tactile_aux, "tactile_target"):
+            self.tactile_aux.tactile_target.module.load_state_dict(self.tactile.spatial.state_dict())
+        if hasattr(self.tactile_aux, "state_target"):
+            self.tactile_aux.state_target.module.load_state_dict(
+                self.action_head.state_encoder.state_dict())
+
+    @torch.no_grad()
     def teacher_distances(self) -> dict[str, torch.Tensor]:
         d = {}
         if self.tactile_aux is not None and hasattr(self.tactile_aux, "tactile_target"):
@@ -258,6 +289,7 @@ class UniVLaTPolicy(nn.Module):
 
         Touches only the backbone, tactile pathway and action head, never `tactile_aux`.
         """
+        self._check_batch(batch, training=False)
         device = self.action_head.position_embedding.weight.device
         pre = self._prefix(batch, device)
         B = pre["state"].shape[0]

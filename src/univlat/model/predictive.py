@@ -41,8 +41,11 @@ class EMATeacher(nn.Module):
 
     @torch.no_grad()
     def update(self, online: nn.Module, decay: float) -> None:
-        for p_t, p_o in zip(self.module.parameters(), online.parameters(), strict=True):
-            p_t.mul_(decay).add_(p_o.detach().to(p_t.dtype), alpha=1.0 - decay)
+        """theta_t <- decay * theta_t + (1 - decay) * theta_o, one fused pass over all tensors."""
+        targets = list(self.module.parameters())
+        sources = [p.detach().to(t.dtype) for t, p in
+                   zip(targets, online.parameters(), strict=True)]
+        torch._foreach_lerp_(targets, sources, 1.0 - decay)
         for b_t, b_o in zip(self.module.buffers(), online.buffers(), strict=True):
             b_t.copy_(b_o)
 
