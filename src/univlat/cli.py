@@ -54,7 +54,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                       precision=args.precision, resume=args.resume, progress=not args.quiet,
                       tensorboard=not args.no_tensorboard)
     _, last = train_policy(cfg, dataset, normalizer, run)
-    logging.getLogger("univlat").info("final metrics: %s", json.dumps(last))
+    losses = {k: round(v, 4) for k, v in last.items() if k.startswith("loss")}
+    logging.getLogger("univlat").info("final losses: %s (all metrics: %s)", json.dumps(losses),
+                                      Path(args.out) / "metrics.jsonl")
     return 0
 
 
