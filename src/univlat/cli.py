@@ -8,6 +8,8 @@ import logging
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from univlat.config import PRESETS, VARIANTS, ConfigError
 
 
@@ -39,14 +41,26 @@ def cmd_train(args: argparse.Namespace) -> int:
                        ("optim.seed", args.seed)):
         if value is not None:
             overrides[key] = value
-    cfg = make_config(args.preset, args.variant, **overrides)
-    if args.data != "synthetic":
-        raise ConfigError(f"--data: only 'synthetic' is available in this version, got "
-                          f"{args.data!r}")
-    episodes = make_backtap_episodes(args.episodes, seed=cfg.optim.seed, frames=args.frames)
+    extras = {}
+    if args.data == ["synthetic"]:
+        cfg = make_config(args.preset, args.variant, **overrides)
+        episodes = make_backtap_episodes(args.episodes, seed=cfg.optim.seed, frames=args.frames)
+    else:
+        from univlat.data.lerobot_source import load_episodes
+        from univlat.tactile.layout import load_layout
+        from univlat.tactile.preprocess import TactilePreprocessor
+
+        layout = load_layout(args.layout)
+        overrides.update({"tactile.region_names": list(layout.region_names),
+                          "tactile.region_dims": list(layout.feature_dims)})
+        cfg = make_config(args.preset, args.variant, **overrides)
+        pre = TactilePreprocessor(layout, deadband=args.deadband)
+        episodes = load_episodes(args.data, pre, progress=not args.quiet)
+        extras["tactile_preprocessor"] = pre.to_dict()
     encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
     cache_visual_features(episodes, encoder, progress=not args.quiet)
     normalizer = Normalizer.fit(episodes)
+    normalizer.extras.update(extras)
     dataset = WindowDataset(episodes, history=cfg.tactile.history, horizon=cfg.prediction.horizon,
                             chunk=cfg.head.action_horizon, normalizer=normalizer)
     run = RunSettings(out_dir=Path(args.out), log_every=args.log_every,
@@ -72,6 +86,50 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(summarise(rows))
     print(f"results: {s.out_dir / 'results.md'}")
     return 0
+
+
+def cmd_data(args: argparse.Namespace) -> int:
+    from univlat.data import report
+    from univlat.tactile.layout import load_layout
+
+    if args.data_command == "info":
+        print(report.dataset_table(args.paths))
+        return 0
+    if args.data_command == "stats":
+        from univlat.data.lerobot import LeRobotDataset
+
+        ds = LeRobotDataset(args.path)
+        print("| feature | dims | min | max | mean | std | q01 | q99 |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|")
+        for key, st in sorted(ds.stats().items()):
+            vals = {k: float(np.mean(st[k])) for k in ("min", "max", "mean", "std", "q01", "q99")
+                    if k in st}
+            dims = int(np.size(st.get("mean", [])))
+            print(f"| {key} | {dims} | " + " | ".join(f"{vals.get(k, float('nan')):.3g}" for k in
+                                                    ("min", "max", "mean", "std", "q01", "q99"))
+                  + " |")
+        return 0
+    if args.data_command == "validate":
+        layout = load_layout(args.layout)
+        problems = [p for path in args.paths for p in report.validate_dataset(path, layout)]
+        for p in problems:
+            print(f"problem: {p}")
+        print(f"{len(problems)} problem(s) in {len(args.paths)} dataset(s)")
+        return 1 if problems else 0
+    if args.data_command == "convert":
+        from univlat.data.lerobot import convert_to_v3
+
+        out = convert_to_v3(args.src, args.dst, codec=args.codec)
+        print(f"wrote LeRobot v3.0 dataset {out}")
+        return 0
+    if args.data_command == "synthetic":
+        from univlat.data.synthetic import make_backtap_episodes
+
+        episodes = make_backtap_episodes(args.episodes, seed=args.seed, frames=args.frames)
+        out = report.episodes_to_lerobot(episodes, args.out, load_layout(None), codec=args.codec)
+        print(f"wrote {len(episodes)} back-tap episodes to {out}")
+        return 0
+    raise ConfigError(f"unknown data command {args.data_command!r}")
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -117,7 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", default="tiny", choices=PRESETS)
     t.add_argument("--variant", default="univlat", choices=VARIANTS)
     t.add_argument("--backbone", default="embedded", choices=["embedded", "toy"])
-    t.add_argument("--data", default="synthetic", help="data source")
+    t.add_argument("--data", nargs="+", default=["synthetic"], metavar="PATH",
+                   help="LeRobot dataset director(y/ies), one per task, or 'synthetic'")
+    t.add_argument("--layout", default=None,
+                   help="skin layout file (JSON/YAML); default: the JQ garment")
+    t.add_argument("--deadband", type=float, default=2.0,
+                   help="counts below this, after baseline removal, are set to 0")
     t.add_argument("--episodes", type=int, default=24, help="synthetic episodes")
     t.add_argument("--frames", type=int, default=250, help="frames per synthetic episode")
     t.add_argument("--out", default="runs/train", help="run directory (checkpoints, metrics)")
@@ -136,6 +199,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override any config field, e.g. --set head.num_layers=2")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)
+
+    dp = sub.add_parser("data", help="LeRobot datasets: info, stats, validate, convert, "
+                        "synthetic")
+    dsub = dp.add_subparsers(dest="data_command", required=True)
+    di = dsub.add_parser("info", help="episodes, frames and duration per task")
+    di.add_argument("paths", nargs="+")
+    dst = dsub.add_parser("stats", help="per-feature statistics from meta/stats.json")
+    dst.add_argument("path")
+    dv = dsub.add_parser("validate", help="check datasets against the layout and the policy")
+    dv.add_argument("paths", nargs="+")
+    dv.add_argument("--layout", default=None, help="skin layout file; default: JQ garment")
+    dc = dsub.add_parser("convert", help="write a v3.0 copy of a v2.1 (or v3.0) dataset")
+    dc.add_argument("src")
+    dc.add_argument("dst")
+    dc.add_argument("--codec", default="libsvtav1", help="video codec (libsvtav1, libx264)")
+    dy = dsub.add_parser("synthetic", help="write the synthetic back-tap task as a LeRobot "
+                         "dataset with raw skin counts",
+                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    dy.add_argument("out")
+    dy.add_argument("--episodes", type=int, default=20)
+    dy.add_argument("--frames", type=int, default=250)
+    dy.add_argument("--seed", type=int, default=0)
+    dy.add_argument("--codec", default="libsvtav1")
+    dp.set_defaults(func=cmd_data)
 
     e = sub.add_parser("export", help="write a deployment copy of a checkpoint")
     e.add_argument("checkpoint", help="checkpoint directory or run directory")

@@ -29,8 +29,9 @@ class Normalizer:
     """Maps raw values to the model's space and back; constant channels map to 0 (no blow-up)."""
 
     def __init__(self, stats: dict[str, dict[str, list[float]]],
-                 modes: dict[str, str] | None = None) -> None:
+                 modes: dict[str, str] | None = None, extras: dict | None = None) -> None:
         self.stats = stats
+        self.extras = dict(extras or {})  # e.g. the tactile preprocessor's settings and scales
         self.modes = dict(DEFAULT_MODES if modes is None else modes)
         for key, mode in self.modes.items():
             if mode not in MODES:
@@ -88,14 +89,14 @@ class Normalizer:
                              f"got shape {x.shape}")
 
     def to_dict(self) -> dict:
-        return {"modes": self.modes, "stats": self.stats}
+        return {"modes": self.modes, "stats": self.stats, "extras": self.extras}
 
     @classmethod
     def from_dict(cls, data: dict) -> Normalizer:
         for key in ("modes", "stats"):
             if key not in data:
                 raise KeyError(f"normalisation file: missing key {key!r}")
-        return cls(data["stats"], data["modes"])
+        return cls(data["stats"], data["modes"], data.get("extras"))
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict()))

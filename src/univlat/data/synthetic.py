@@ -144,3 +144,21 @@ def make_backtap_episodes(n: int, seed: int = 0, frames: int = 250, image_size: 
     rng = np.random.default_rng(seed)
     task = task or BackTapTask()
     return [make_backtap_episode(rng, task, frames, image_size, views) for _ in range(n)]
+
+
+def raw_skin_frames(tactile: np.ndarray, layout, baseline: float = 12.0, gain: float = 200.0,
+                    rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+    """Region features (T, F) back to raw 8-bit device counts, as a garment would record them:
+    patches taxel by taxel, a sleeve's axial profile spread around its circumference."""
+    rng = rng or np.random.default_rng(0)
+    T = len(tactile)
+    out = {d.name: np.full((T, d.channels), baseline, np.float32) for d in layout.devices}
+    lo = 0
+    for region in layout.regions:
+        f = tactile[:, lo : lo + region.feature_dim] * gain
+        lo += region.feature_dim
+        if region.kind == "sleeve":
+            f = np.repeat(f, region.grid[1], axis=1)  # (T, axial * circumferential)
+        out[region.device][:, list(region.channels)] += f
+    return {k: np.clip(v + rng.normal(0, 1.0, v.shape), 0, 255).round().astype(np.uint8)
+            for k, v in out.items()}

@@ -1,0 +1,106 @@
+"""LeRobot datasets -> training episodes, through the one tactile preprocessing path.
+
+Keys (the G1 recording convention): proprio `observation.state` (46), action
+`action.motion_token` (64), raw skin `observation.tactile.<device>` (uint8 per device of the
+layout), camera views = every video/image key (stereo = two keys, sorted by name).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from univlat.data.episodes import Episode
+from univlat.data.lerobot import DatasetError, LeRobotDataset
+from univlat.tactile.layout import SkinLayout
+from univlat.tactile.preprocess import TactilePreprocessor, estimate_baseline
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class DatasetKeys:
+    state: str = "observation.state"
+    action: str = "action.motion_token"
+    tactile_prefix: str = "observation.tactile."
+    baseline_frames: int = 10  # per-episode baseline when no calibration file is given
+
+    def tactile(self, device: str) -> str:
+        return f"{self.tactile_prefix}{device}"
+
+
+def image_keys(ds: LeRobotDataset) -> list[str]:
+    return sorted(k for k, f in ds.features.items() if f.get("dtype") in ("video", "image"))
+
+
+def check_dataset(ds: LeRobotDataset, layout: SkinLayout, keys: DatasetKeys,
+                  state_dim: int = 46, action_dim: int = 64) -> list[str]:
+    """Every mismatch between a dataset's features and what the policy expects."""
+    problems = []
+    expect = {keys.state: [state_dim], keys.action: [action_dim],
+              **{keys.tactile(d.name): [d.channels] for d in layout.devices}}
+    for key, shape in expect.items():
+        feat = ds.features.get(key)
+        if feat is None:
+            problems.append(f"{ds.root}: feature {key!r} missing (expected shape {shape})")
+        elif list(feat.get("shape", [])) != shape:
+            problems.append(f"{ds.root}: feature {key!r} has shape {feat.get('shape')}, "
+                            f"expected {shape}")
+    if not image_keys(ds):
+        problems.append(f"{ds.root}: no video or image feature (camera views)")
+    return problems
+
+
+def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor,
+                  keys: DatasetKeys | None = None, fit_region_scale: bool = True,
+                  progress: bool = True) -> list[Episode]:
+    """Read every episode of every dataset; tactile features via `preprocessor`.
+
+    With `fit_region_scale`, the per-region normalisation is fitted on these episodes first
+    (the preprocessor then carries it, to be saved with the checkpoint).
+    """
+    keys = keys or DatasetKeys()
+    layout = preprocessor.layout
+    datasets = [LeRobotDataset(r) for r in roots]
+    for ds in datasets:
+        problems = check_dataset(ds, layout, keys)
+        if problems:
+            raise DatasetError("; ".join(problems))
+    raw_eps: list[tuple[LeRobotDataset, int, dict]] = []
+    total = sum(len(ds.episodes) for ds in datasets)
+    bar = tqdm(total=total, desc="reading episodes", unit="ep", disable=not progress)
+    for ds in datasets:
+        want = [keys.state, keys.action, *[keys.tactile(d) for d in layout.device_names],
+                *image_keys(ds)]
+        for i in range(len(ds.episodes)):
+            raw_eps.append((ds, i, ds.load_episode(i, want)))
+            bar.update(1)
+    bar.close()
+    baselines = []
+    for _, _, arrays in raw_eps:
+        if preprocessor.baseline:
+            baselines.append(preprocessor.baseline)
+        else:
+            baselines.append({d: estimate_baseline(arrays[keys.tactile(d)], keys.baseline_frames)
+                              for d in layout.device_names})
+    frames = [{d: a[keys.tactile(d)] for d in layout.device_names} for _, _, a in raw_eps]
+    if fit_region_scale:
+        preprocessor.fit_region_scale(frames, baselines=baselines)
+    episodes = []
+    for (ds, i, arrays), base, tact in zip(raw_eps, baselines, frames, strict=True):
+        views = np.stack([arrays[k] for k in image_keys(ds)], axis=1)  # (T, V, H, W, 3)
+        info = ds.episodes[i]
+        episodes.append(Episode(
+            instruction=info.tasks[0] if info.tasks else "",
+            state=arrays[keys.state].astype(np.float32),
+            action=arrays[keys.action].astype(np.float32),
+            tactile=preprocessor(tact, base).astype(np.float32), images=views,
+            task=info.tasks[0] if info.tasks else ds.root.name))
+    log.info("%d episodes, %d frames from %d dataset(s)", len(episodes),
+             sum(len(e) for e in episodes), len(datasets))
+    return episodes

@@ -1,0 +1,113 @@
+"""Dataset statistics (the paper's "Retained demonstrations" table), validation, export."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from univlat.data.episodes import Episode
+from univlat.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
+from univlat.data.lerobot_source import DatasetKeys, check_dataset, image_keys
+from univlat.data.synthetic import raw_skin_frames
+from univlat.tactile.layout import SkinLayout
+
+
+def _duration(seconds: float) -> str:
+    s = round(seconds)
+    h, m, s = s // 3600, s % 3600 // 60, s % 60
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
+
+
+def dataset_table(roots: Sequence[str | Path]) -> str:
+    """Episodes, frames and duration per task, with a total row (Markdown)."""
+    per_task: dict[str, list[int]] = defaultdict(lambda: [0, 0])
+    fps_seen = set()
+    for root in roots:
+        ds = LeRobotDataset(root)
+        fps_seen.add(ds.fps)
+        for ep in ds.episodes:
+            task = ep.tasks[0] if ep.tasks else Path(root).name
+            per_task[task][0] += 1
+            per_task[task][1] += ep.length
+    fps = fps_seen.pop() if len(fps_seen) == 1 else None
+    lines = ["| Task | Episodes | Frames | Duration |", "|---|---:|---:|---:|"]
+    total = [0, 0]
+    for task, (n, frames) in sorted(per_task.items()):
+        dur = _duration(frames / fps) if fps else "n/a"
+        lines.append(f"| {task} | {n} | {frames:,} | {dur} |")
+        total[0] += n
+        total[1] += frames
+    dur = _duration(total[1] / fps) if fps else "n/a (mixed fps)"
+    lines.append(f"| **Total** | {total[0]} | {total[1]:,} | {dur} |")
+    return "\n".join(lines)
+
+
+def validate_dataset(root: str | Path, layout: SkinLayout, keys: DatasetKeys | None = None,
+                     state_dim: int = 46, action_dim: int = 64) -> list[str]:
+    """Every problem found, each naming file, episode and key; empty when the dataset is fine."""
+    keys = keys or DatasetKeys()
+    try:
+        ds = LeRobotDataset(root)
+    except DatasetError as err:
+        return [str(err)]
+    problems = check_dataset(ds, layout, keys, state_dim, action_dim)
+    if problems:
+        return problems
+    want = [keys.state, keys.action, *[keys.tactile(d) for d in layout.device_names],
+            *image_keys(ds)]
+    for i, ep in enumerate(ds.episodes):
+        try:
+            arrays = ds.load_episode(i, want)
+        except Exception as err:  # report and go on: the user wants every problem at once
+            problems.append(f"episode {ep.index}: {err}")
+            continue
+        for key in (keys.state, keys.action):
+            bad = ~np.isfinite(arrays[key])
+            if bad.any():
+                t = int(np.argwhere(bad)[0][0])
+                problems.append(f"{ds.root}: episode {ep.index}, key {key!r}: non-finite value "
+                                f"at frame {t}")
+        tokens = arrays[keys.action]
+        if np.abs(tokens).max() > 1.25:
+            problems.append(f"{ds.root}: episode {ep.index}, key {keys.action!r}: |token| up to "
+                            f"{np.abs(tokens).max():.2f}, outside the deployment check (1.25)")
+        if ep.length < 8:
+            problems.append(f"{ds.root}: episode {ep.index}: only {ep.length} frames")
+    return problems
+
+
+def episodes_to_lerobot(episodes: Sequence[Episode], out: str | Path, layout: SkinLayout,
+                        fps: int = 50, codec: str = "libsvtav1", seed: int = 0) -> Path:
+    """Write episodes (with region features) as a LeRobot v3.0 dataset of raw skin counts,
+    stereo views and motion tokens: the keys of a real G1 recording."""
+    rng = np.random.default_rng(seed)
+    first = episodes[0]
+    V = first.images.shape[1]
+    H, W = first.images.shape[2:4]
+    features = {
+        "observation.state": {"dtype": "float32", "shape": [first.state.shape[1]],
+                              "names": None},
+        "action.motion_token": {"dtype": "float32", "shape": [first.action.shape[1]],
+                                "names": None},
+        **{f"observation.tactile.{d.name}": {"dtype": "uint8", "shape": [d.channels],
+                                             "names": None} for d in layout.devices},
+        **{f"observation.images.ego_view_{side}": {"dtype": "video", "shape": [H, W, 3],
+                                                   "names": ["height", "width", "channel"]}
+           for side in ("left", "right")[:V]},
+    }
+    writer = LeRobotWriter(out, fps, features, codec=codec)
+    try:
+        for ep in episodes:
+            raw = raw_skin_frames(ep.tactile, layout, rng=rng)
+            frames = {"observation.state": ep.state, "action.motion_token": ep.action,
+                      **{f"observation.tactile.{k}": v for k, v in raw.items()},
+                      **{f"observation.images.ego_view_{side}": ep.images[:, v]
+                         for v, side in enumerate(("left", "right")[:V])}}
+            writer.add_episode(frames, ep.instruction)
+        return writer.finalize()
+    except BaseException:
+        writer.abort()
+        raise

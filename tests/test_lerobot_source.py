@@ -1,0 +1,81 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from univlat.config import JQ_REGION_DIMS
+from univlat.data.lerobot_source import load_episodes
+from univlat.data.report import dataset_table, episodes_to_lerobot, validate_dataset
+from univlat.data.synthetic import make_backtap_episodes
+from univlat.tactile.layout import jq_garment
+from univlat.tactile.preprocess import TactilePreprocessor
+
+pytest.importorskip("pyarrow")
+pytest.importorskip("av")
+BACK = slice(JQ_REGION_DIMS[0], JQ_REGION_DIMS[0] + JQ_REGION_DIMS[1])
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rec") / "backtap"
+    episodes = make_backtap_episodes(3, seed=5, frames=120)
+    episodes_to_lerobot(episodes, root, jq_garment(), codec="libx264")
+    return root, episodes
+
+
+def test_raw_recording_comes_back_as_the_same_touch(recorded):
+    root, originals = recorded
+    pre = TactilePreprocessor(jq_garment(), deadband=3.0)
+    episodes = load_episodes([root], pre, progress=False)
+    assert [len(e) for e in episodes] == [120, 120, 120]
+    assert pre.region_scale is not None and pre.region_scale.shape == (8,)
+    for got, want in zip(episodes, originals, strict=True):
+        assert got.tactile.shape == (120, 144)
+        touch = want.extras["touch"]
+        back = got.tactile[:, BACK].sum(1)
+        assert back[touch].min() > 0 and back[~touch].mean() < 0.05 * back[touch].mean()
+        np.testing.assert_array_equal(got.state, want.state)
+        np.testing.assert_array_equal(got.action, want.action)
+        assert got.images.shape == (120, 2, 64, 64, 3)
+        assert got.instruction == want.instruction
+        # features recovered up to the fitted region scale: same pattern of contact
+        corr = np.corrcoef(got.tactile[:, BACK].ravel(), want.tactile[:, BACK].ravel())[0, 1]
+        assert corr > 0.95
+
+
+def test_info_table_and_validation(recorded, tmp_path):
+    root, _ = recorded
+    table = dataset_table([root])
+    assert "| 3 | 360 | 00:07 |" in table and "**Total** | 3 | 360" in table
+    assert validate_dataset(root, jq_garment()) == []
+    from univlat.tactile.layout import SkinLayout
+
+    data = jq_garment().to_dict()
+    data["devices"][0]["channels"] = 128  # a smaller torso than the recording has
+    data["regions"] = [r for r in data["regions"] if r["name"] in
+                       ("left_shoulder", "left_arm", "right_arm")]
+    problems = validate_dataset(root, SkinLayout.from_dict(data))
+    assert problems == [f"{root}: feature 'observation.tactile.torso' has shape [256], "
+                        "expected [128]"]
+    problems = validate_dataset(tmp_path / "nothing", jq_garment())
+    assert problems and "meta/info.json: missing" in problems[0]
+
+
+def test_cli_trains_on_a_dataset_and_saves_the_tactile_preprocessing(recorded, tmp_path):
+    root, _ = recorded
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "univlat.cli", "train", "--data", str(root),
+                           "--backbone", "toy", "--steps", "2", "--batch-size", "4", "--quiet",
+                           "--no-tensorboard", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    norm = json.loads((out / "checkpoint-0000002" / "normalization.json").read_text())
+    pre = TactilePreprocessor.from_dict(norm["extras"]["tactile_preprocessor"])
+    assert pre.layout == jq_garment() and pre.region_scale is not None
+    proc = subprocess.run([sys.executable, "-m", "univlat.cli", "data", "validate", str(root),
+                           str(tmp_path / "missing")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "1 problem(s) in 2 dataset(s)" in proc.stdout
