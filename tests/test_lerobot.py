@@ -150,3 +150,26 @@ def test_writer_refuses_bad_episodes_and_never_leaves_half_a_dataset(tmp_path):
     _write(tmp_path / "ds", [ep])
     with pytest.raises(FileExistsError):
         LeRobotWriter(tmp_path / "ds", 50, FEATURES)
+
+
+def test_image_features_stored_in_parquet_are_decoded(tmp_path):
+    import io
+
+    from PIL import Image
+
+    episodes = _episodes(1, T=6, seed=3)
+    _write_v21(tmp_path / "old", episodes)
+    frames = episodes[0]["observation.images.ego_view_left"]
+    blobs = []
+    for f in frames:
+        buf = io.BytesIO()
+        Image.fromarray(f).save(buf, format="PNG")
+        blobs.append({"bytes": buf.getvalue(), "path": None})
+    path = tmp_path / "old/data/chunk-000/episode_000000.parquet"
+    table = pq.read_table(path).append_column("observation.images.wrist", pa.array(blobs))
+    pq.write_table(table, path)
+    info = json.loads((tmp_path / "old/meta/info.json").read_text())
+    info["features"]["observation.images.wrist"] = {"dtype": "image", "shape": [64, 64, 3]}
+    (tmp_path / "old/meta/info.json").write_text(json.dumps(info))
+    got = LeRobotDataset(tmp_path / "old").load_episode(0, ["observation.images.wrist"])
+    np.testing.assert_array_equal(got["observation.images.wrist"], frames)  # PNG is lossless

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -28,9 +29,10 @@ def _parse_overrides(items: list[str]) -> dict:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from univlat.config import make_config
+    from univlat.data.image_transforms import ViewTransform
     from univlat.data.normalize import Normalizer
     from univlat.data.synthetic import make_backtap_episodes
-    from univlat.data.visual_cache import cache_visual_features
+    from univlat.data.visual_cache import cache_visual_features, default_cache_dir
     from univlat.data.windows import WindowDataset
     from univlat.model.backbone import build_backbone
     from univlat.train.trainer import RunSettings, train_policy
@@ -41,7 +43,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                        ("optim.seed", args.seed)):
         if value is not None:
             overrides[key] = value
-    extras = {}
+    extras: dict = {}
+    transform, cache_dir = None, None
     if args.data == ["synthetic"]:
         cfg = make_config(args.preset, args.variant, **overrides)
         episodes = make_backtap_episodes(args.episodes, seed=cfg.optim.seed, frames=args.frames)
@@ -57,8 +60,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         pre = TactilePreprocessor(layout, deadband=args.deadband)
         episodes = load_episodes(args.data, pre, progress=not args.quiet)
         extras["tactile_preprocessor"] = pre.to_dict()
+        size = cfg.backbone.image_size
+        transform = ViewTransform(size=size, resize=size, train=False)
+        extras["image_transform"] = dataclasses.asdict(transform)
+        cache_dir = None if args.no_visual_cache else Path(args.cache_dir or default_cache_dir())
     encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
-    cache_visual_features(episodes, encoder, progress=not args.quiet)
+    cache_visual_features(episodes, encoder, progress=not args.quiet, transform=transform,
+                          cache_dir=cache_dir)
     normalizer = Normalizer.fit(episodes)
     normalizer.extras.update(extras)
     dataset = WindowDataset(episodes, history=cfg.tactile.history, horizon=cfg.prediction.horizon,
@@ -181,6 +189,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skin layout file (JSON/YAML); default: the JQ garment")
     t.add_argument("--deadband", type=float, default=2.0,
                    help="counts below this, after baseline removal, are set to 0")
+    t.add_argument("--cache-dir", default=None,
+                   help="frozen-encoder feature cache (default: $UNIVLAT_CACHE or "
+                        "~/.cache/univlat)")
+    t.add_argument("--no-visual-cache", action="store_true",
+                   help="encode frames again instead of reusing cached features")
     t.add_argument("--episodes", type=int, default=24, help="synthetic episodes")
     t.add_argument("--frames", type=int, default=250, help="frames per synthetic episode")
     t.add_argument("--out", default="runs/train", help="run directory (checkpoints, metrics)")

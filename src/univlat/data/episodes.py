@@ -20,6 +20,7 @@ class Episode:
     visual_latent: np.ndarray | None = None  # (T, Dv) frozen visual latent cache
     extras: dict[str, np.ndarray] = field(default_factory=dict)  # per-frame labels, events
     task: str = ""
+    source: str = ""  # where it came from (dataset + episode + file stamp): keys on-disk caches
 
     def __post_init__(self) -> None:
         T = len(self.state)

@@ -54,6 +54,25 @@ def _read_table(path: Path):
         raise DatasetError(f"{path}: cannot read parquet ({err})") from err
 
 
+def _decode_images(col, path: Path, key: str) -> np.ndarray:
+    """LeRobot image features: a struct {bytes, path} per row holding an encoded PNG/JPEG."""
+    import io
+
+    from PIL import Image
+
+    out = []
+    for n, item in enumerate(col.to_pylist()):
+        data = item.get("bytes") if isinstance(item, dict) else item
+        if data is None and isinstance(item, dict) and item.get("path"):
+            data = (path.parent / item["path"]).read_bytes()
+        try:
+            out.append(np.asarray(Image.open(io.BytesIO(data)).convert("RGB")))
+        except Exception as err:
+            raise DatasetError(f"{path}: row {n}, key {key!r}: cannot decode image "
+                               f"({err})") from err
+    return np.stack(out)
+
+
 def _stats(values: np.ndarray) -> dict[str, list]:
     s = compute_stats(values.reshape(len(values), -1))
     flat = values.reshape(len(values), -1).astype(np.float64)
@@ -263,7 +282,9 @@ class LeRobotDataset:
             cols = {}
             for name in table.column_names:
                 col = table.column(name).combine_chunks()
-                if hasattr(col, "flatten") and hasattr(col.type, "value_type"):  # list columns
+                if self.features.get(name, {}).get("dtype") == "image":
+                    cols[name] = _decode_images(col, path, name)
+                elif hasattr(col, "flatten") and hasattr(col.type, "value_type"):  # lists
                     flat = col.flatten().to_numpy(zero_copy_only=False)
                     cols[name] = flat.reshape(len(col), -1) if len(col) else flat
                 else:

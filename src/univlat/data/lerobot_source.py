@@ -95,12 +95,14 @@ def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor
     for (ds, i, arrays), base, tact in zip(raw_eps, baselines, frames, strict=True):
         views = np.stack([arrays[k] for k in image_keys(ds)], axis=1)  # (T, V, H, W, 3)
         info = ds.episodes[i]
+        stamp = ds._data_file(info).stat()
         episodes.append(Episode(
             instruction=info.tasks[0] if info.tasks else "",
             state=arrays[keys.state].astype(np.float32),
             action=arrays[keys.action].astype(np.float32),
             tactile=preprocessor(tact, base).astype(np.float32), images=views,
-            task=info.tasks[0] if info.tasks else ds.root.name))
+            task=info.tasks[0] if info.tasks else ds.root.name,
+            source=f"{ds.root.resolve()}#{info.index}@{stamp.st_size}:{stamp.st_mtime_ns}"))
     log.info("%d episodes, %d frames from %d dataset(s)", len(episodes),
              sum(len(e) for e in episodes), len(datasets))
     return episodes

@@ -1,39 +1,87 @@
 """Encode every frame once with the frozen image encoder, so training never re-encodes the
-current view or the four future views of each window."""
+current view or the four future views of each window.
+
+With a cache directory, the features of each episode are stored on disk under a key made of
+the encoder, the view transform and the episode's source (dataset, index, file stamp), and
+reused by every later run on the same (backbone, dataset).
+"""
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
 from univlat.data.episodes import Episode
+from univlat.data.image_transforms import ViewTransform
 from univlat.model.backbone import VisionLanguageBackbone
 
 log = logging.getLogger(__name__)
 
 
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("UNIVLAT_CACHE", Path.home() / ".cache" / "univlat")) / "visual"
+
+
+def _key(ep: Episode, backbone: VisionLanguageBackbone, transform: ViewTransform | None) -> str:
+    text = f"{backbone.cache_identity()}|{transform}|{ep.source}"
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
 @torch.no_grad()
+def _encode(ep: Episode, backbone: VisionLanguageBackbone, transform: ViewTransform | None,
+            batch_frames: int, bar) -> np.ndarray:
+    chunks = []
+    for lo in range(0, len(ep), batch_frames):
+        imgs = torch.from_numpy(ep.images[lo : lo + batch_frames]).permute(0, 1, 4, 2, 3)
+        if transform is not None:
+            imgs = transform(imgs)
+        chunks.append(backbone.encode_images(imgs).half().cpu().numpy())
+        bar.update(len(imgs))
+    return np.concatenate(chunks)
+
+
 def cache_visual_features(episodes: Sequence[Episode], backbone: VisionLanguageBackbone,
                           batch_frames: int = 32, keep_images: bool = False,
-                          progress: bool = True) -> None:
-    """Fill `image_features` (T, V, P, D) float16 and `visual_latent` (T, D) in place."""
+                          progress: bool = True, transform: ViewTransform | None = None,
+                          cache_dir: str | Path | None = None) -> None:
+    """Fill `image_features` (T, V, P, D) float16 and `visual_latent` (T, D) in place.
+
+    `transform` is the deployment (centre-crop) view transform; `cache_dir` enables the on-disk
+    cache for episodes that know their `source`.
+    """
     todo = [e for e in episodes if e.image_features is None and e.images is not None]
-    total = sum(len(e) for e in todo)
-    bar = tqdm(total=total, desc="encoding frames", unit="frame", disable=not progress)
+    bar = tqdm(total=sum(len(e) for e in todo), desc="encoding frames", unit="frame",
+               disable=not progress)
+    hits = 0
     for ep in todo:
-        chunks = []
-        for lo in range(0, len(ep), batch_frames):
-            imgs = torch.from_numpy(ep.images[lo : lo + batch_frames]).permute(0, 1, 4, 2, 3)
-            chunks.append(backbone.encode_images(imgs).half().cpu().numpy())
-            bar.update(len(imgs))
-        ep.image_features = np.concatenate(chunks)
+        path = None
+        if cache_dir is not None and ep.source:
+            path = Path(cache_dir) / f"{_key(ep, backbone, transform)}.npy"
+        if path is not None and path.is_file():
+            feats = np.load(path)
+            if feats.shape[:2] == ep.images.shape[:2]:
+                ep.image_features = feats
+                hits += 1
+                bar.update(len(ep))
+        if ep.image_features is None:
+            ep.image_features = _encode(ep, backbone, transform, batch_frames, bar)
+            if path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(f".tmp{os.getpid()}.npy")
+                np.save(tmp, ep.image_features)
+                os.replace(tmp, path)
         mask = torch.ones(ep.image_features.shape[:2], dtype=torch.bool)
         ep.visual_latent = backbone.visual_latent(
             torch.from_numpy(ep.image_features), mask).numpy().astype(np.float32)
         if not keep_images:
             ep.images = None
     bar.close()
+    if cache_dir is not None:
+        log.info("visual cache %s: %d of %d episodes reused", cache_dir, hits, len(todo))

@@ -16,17 +16,20 @@ import torch
 from torch.utils.data import Dataset
 
 from univlat.data.episodes import Episode
+from univlat.data.image_transforms import ViewTransform
 from univlat.data.normalize import Normalizer
 
 
 class WindowDataset(Dataset):
     def __init__(self, episodes: Sequence[Episode], history: int = 4, horizon: int = 4,
-                 chunk: int = 40, normalizer: Normalizer | None = None) -> None:
+                 chunk: int = 40, normalizer: Normalizer | None = None,
+                 image_transform: ViewTransform | None = None) -> None:
         if not episodes:
             raise ValueError("WindowDataset: no episodes given")
         self.episodes = list(episodes)
         self.history, self.horizon, self.chunk = history, horizon, chunk
         self.normalizer = normalizer
+        self.image_transform = image_transform  # applied to raw views (random crop in training)
         lengths = np.array([len(e) for e in self.episodes])
         self._ep = np.repeat(np.arange(len(self.episodes)), lengths)
         self._t = np.concatenate([np.arange(n) for n in lengths])
@@ -63,6 +66,9 @@ class WindowDataset(Dataset):
         elif ep.images is not None:
             sample["images"] = torch.from_numpy(ep.images[t]).permute(0, 3, 1, 2).contiguous()
             sample["images_future"] = torch.from_numpy(ep.images[fut_c]).permute(0, 1, 4, 2, 3)
+            if self.image_transform is not None:
+                for key in ("images", "images_future"):
+                    sample[key] = self.image_transform(sample[key])
         if ep.visual_latent is not None:
             sample["visual_future_latent"] = torch.from_numpy(
                 ep.visual_latent[fut_c].astype(np.float32))

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from univlat.data.image_transforms import ViewTransform
 from univlat.data.normalize import Normalizer
 from univlat.model.policy import UniVLaTPolicy
 
@@ -19,6 +20,18 @@ class ChunkPredictor:
     def __init__(self, policy: UniVLaTPolicy, normalizer: Normalizer | None) -> None:
         self.policy = policy.eval()
         self.normalizer = normalizer
+        extras = normalizer.extras if normalizer is not None else {}
+        # the centre-crop view transform the features were cached with in training
+        spec = extras.get("image_transform")
+        self.transform = ViewTransform(**{**spec, "train": False}) if spec else None
+
+    @property
+    def tactile_preprocessor(self):
+        """The skin preprocessing this checkpoint was trained with (None for feature inputs)."""
+        from univlat.tactile.preprocess import TactilePreprocessor
+
+        spec = (self.normalizer.extras if self.normalizer else {}).get("tactile_preprocessor")
+        return TactilePreprocessor.from_dict(spec) if spec else None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> ChunkPredictor:
@@ -45,6 +58,8 @@ class ChunkPredictor:
         else:
             imgs = np.stack([o["images"] for o in observations])  # (B, V, H, W, 3)
             batch["images"] = torch.from_numpy(imgs).permute(0, 1, 4, 2, 3)
+            if self.transform is not None:
+                batch["images"] = self.transform(batch["images"])
         if "image_mask" in observations[0]:
             batch["image_mask"] = torch.from_numpy(
                 np.stack([o["image_mask"] for o in observations]).astype(bool))
