@@ -57,6 +57,9 @@ def test_v3_write_read_round_trip(tmp_path):
         err = np.abs(video.astype(float) - ep["observation.images.ego_view_left"]).mean()
         assert err < 6.0  # lossy codec, a few grey levels
         np.testing.assert_array_equal(got["frame_index"], np.arange(30))
+    tasks = pq.read_table(tmp_path / "ds/meta/tasks.parquet")
+    assert tasks.column("task").to_pylist() == ["task 0", "task 1"]
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
     stats = ds.stats()
     for key in ("min", "max", "mean", "std", "count", "q01", "q99"):
         assert key in stats["observation.state"]

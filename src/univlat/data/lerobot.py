@@ -54,6 +54,25 @@ def _read_table(path: Path):
         raise DatasetError(f"{path}: cannot read parquet ({err})") from err
 
 
+def _tasks_table(tasks: list[str]):
+    """LeRobot reads tasks.parquet as a pandas frame indexed by the task text, with a
+    `task_index` column; the pandas schema metadata says which column is the index."""
+    pa, _ = _pa()
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": None},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode",
+             "numpy_type": "object", "metadata": None},
+        ],
+    }
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
+                      "task": pa.array(tasks, pa.string())})
+    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+
+
 def _decode_images(col, path: Path, key: str) -> np.ndarray:
     """LeRobot image features: a struct {bytes, path} per row holding an encoded PNG/JPEG."""
     import io
@@ -126,6 +145,7 @@ class LeRobotWriter:
         ep = len(self._episodes)
         task_index = self._tasks.setdefault(task, len(self._tasks))
         record = {"episode_index": ep, "tasks": [task], "length": T,
+                  "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
                   "data/chunk_index": 0, "data/file_index": 0,
                   "dataset_from_index": self._frames, "dataset_to_index": self._frames + T}
         for key in self._videos:
@@ -181,8 +201,7 @@ class LeRobotWriter:
         episodes = {k: [e[k] for e in self._episodes] for k in self._episodes[0]}
         pq.write_table(pa.table(episodes), self.tmp / "meta/episodes/chunk-000/file-000.parquet")
         tasks = sorted(self._tasks, key=self._tasks.get)
-        pq.write_table(pa.table({"task_index": list(range(len(tasks))), "task": tasks}),
-                       self.tmp / "meta/tasks.parquet")
+        pq.write_table(_tasks_table(tasks), self.tmp / "meta/tasks.parquet")
         (self.tmp / "meta/stats.json").write_text(json.dumps(stats))
         features = dict(self.features)
         features.update({"timestamp": {"dtype": "float32", "shape": [1], "names": None},
