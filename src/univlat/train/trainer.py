@@ -73,8 +73,9 @@ def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normaliz
     if micro * world * opt_cfg.grad_accum != opt_cfg.batch_size or micro < 1:
         raise ValueError(f"optim.batch_size={opt_cfg.batch_size} must be a multiple of "
                          f"processes ({world}) x grad_accum ({opt_cfg.grad_accum})")
-    set_seed(opt_cfg.seed)
+    set_seed(opt_cfg.seed)  # the same initial weights on every process
     model = UniVLaTPolicy(cfg, backbone=backbone)
+    set_seed(opt_cfg.seed, device_specific=True)  # then different noise and flow times per rank
     optimizer = torch.optim.AdamW(model.trainable_parameters(), lr=opt_cfg.lr,
                                   betas=tuple(opt_cfg.betas), weight_decay=opt_cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
