@@ -79,3 +79,22 @@ def test_cli_trains_on_a_dataset_and_saves_the_tactile_preprocessing(recorded, t
     proc = subprocess.run([sys.executable, "-m", "univlat.cli", "data", "validate", str(root),
                            str(tmp_path / "missing")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1 and "1 problem(s) in 2 dataset(s)" in proc.stdout
+
+
+def test_deployment_path_reproduces_the_training_features(recorded):
+    """The robot-side loop gets raw device frames; the saved preprocessing must turn them into
+    the very features the policy was trained on."""
+    import torch
+
+    from univlat.data.lerobot import LeRobotDataset
+    from univlat.tactile.preprocess import estimate_baseline
+
+    root, _ = recorded
+    pre = TactilePreprocessor(jq_garment(), deadband=3.0)
+    trained = load_episodes([root], pre, progress=False)[1].tactile
+    deployed = TactilePreprocessor.from_dict(json.loads(json.dumps(pre.to_dict())))
+    raw = LeRobotDataset(root).load_episode(1)
+    frames = {d: raw[f"observation.tactile.{d}"] for d in deployed.layout.device_names}
+    baseline = {d: estimate_baseline(v, 10) for d, v in frames.items()}  # session start
+    live = deployed({d: torch.from_numpy(v[40:44]) for d, v in frames.items()}, baseline)
+    np.testing.assert_allclose(live.numpy(), trained[40:44], rtol=1e-6, atol=1e-6)

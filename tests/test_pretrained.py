@@ -60,3 +60,23 @@ def test_shape_mismatch_names_the_tensor(tmp_path):
     save_file({"backbone.model.x": torch.zeros(1)}, str(tmp_path / "model.safetensors"))
     with pytest.raises(ValueError, match="no 'action_head"):
         load_gr00t_action_head(target, tmp_path)
+
+
+def test_training_can_start_from_a_released_head(tmp_path):
+    from univlat.data.normalize import Normalizer
+    from univlat.data.synthetic import make_backtap_episodes
+    from univlat.data.windows import WindowDataset
+    from univlat.train.trainer import RunSettings, train_policy
+
+    torch.manual_seed(7)
+    source = UniVLaTPolicy(tiny_config("univlat"))
+    released = _released_like(tmp_path, source)
+    eps = make_backtap_episodes(1, frames=50)
+    norm = Normalizer.fit(eps)
+    cfg = tiny_config("univlat", **{"optim.steps": 1, "optim.batch_size": 2, "optim.lr": 0.0})
+    model, _ = train_policy(cfg, WindowDataset(eps, normalizer=norm), norm,
+                            RunSettings(out_dir=tmp_path / "run", progress=False,
+                                        tensorboard=False, init_head=tmp_path))
+    sd = model.state_dict()  # lr 0: one step leaves the released weights where they were
+    assert torch.equal(sd["action_head.model.proj_out_2.weight"],
+                       released["action_head.model.proj_out_2.weight"])

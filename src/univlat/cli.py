@@ -74,7 +74,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     run = RunSettings(out_dir=Path(args.out), log_every=args.log_every,
                       save_every=args.save_every, num_workers=args.workers,
                       precision=args.precision, resume=args.resume, progress=not args.quiet,
-                      tensorboard=not args.no_tensorboard)
+                      tensorboard=not args.no_tensorboard,
+                      init_head=Path(args.init_head) if args.init_head else None)
     _, last = train_policy(cfg, dataset, normalizer, run)
     losses = {k: round(v, 4) for k, v in last.items() if k.startswith("loss")}
     logging.getLogger("univlat").info("final losses: %s (all metrics: %s)", json.dumps(losses),
@@ -207,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--log-every", type=int, default=10)
     t.add_argument("--save-every", type=int, default=1000)
     t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    t.add_argument("--init-head", metavar="CKPT", default=None,
+                   help="start the action head from a released GR00T checkpoint (safetensors "
+                        "file or directory); build the policy with its widths (--preset gr00t)")
     t.add_argument("--no-tensorboard", action="store_true")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config field, e.g. --set head.num_layers=2")

@@ -50,6 +50,7 @@ class RunSettings:
     resume: bool = False
     progress: bool = True
     tensorboard: bool = True
+    init_head: Path | None = None  # a released GR00T checkpoint whose action head to start from
 
 
 def _mixed_precision(precision: str) -> str:
@@ -75,6 +76,11 @@ def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normaliz
                          f"processes ({world}) x grad_accum ({opt_cfg.grad_accum})")
     set_seed(opt_cfg.seed)  # the same initial weights on every process
     model = UniVLaTPolicy(cfg, backbone=backbone)
+    if run.init_head is not None:
+        from univlat.model.pretrained import load_gr00t_action_head
+
+        report = load_gr00t_action_head(model, run.init_head)
+        log.info("action head from %s: %d tensors", run.init_head, len(report.loaded))
     set_seed(opt_cfg.seed, device_specific=True)  # then different noise and flow times per rank
     optimizer = torch.optim.AdamW(model.trainable_parameters(), lr=opt_cfg.lr,
                                   betas=tuple(opt_cfg.betas), weight_decay=opt_cfg.weight_decay)
