@@ -3,6 +3,12 @@
 Touch is the only carrier of the instruction, so `no_tactile` should sit near the majority-class
 rate while the tactile variants follow the touch. Prints a table and writes `results.json` and
 `results.md` into the output directory.
+
+Schedule: 1200 steps at batch 16 per variant. With the paper's latent loss, the magnitude term
+is large at the start (target norms ~11, predictions ~0) and, through AdamW's second moments
+on the shared trunk, slows how fast the predictive variants pick up touch; at 600 steps x 32
+they stayed near chance while tactile_no_pred learned. More, smaller steps get every variant
+past that transient inside the time budget; the loss itself is the paper's.
 """
 
 from __future__ import annotations
