@@ -127,10 +127,6 @@ class LeRobotWriter:
         self._tasks: dict[str, int] = {}
         self._frames = 0
 
-    @property
-    def video_keys(self) -> list[str]:
-        return list(self._videos)
-
     def add_episode(self, frames: dict[str, np.ndarray], task: str) -> None:
         missing = sorted(set(self.features) - set(frames))
         if missing:
@@ -287,7 +283,7 @@ class LeRobotDataset:
                                    r))
         return out
 
-    def _data_file(self, ep: EpisodeInfo) -> Path:
+    def data_file(self, ep: EpisodeInfo) -> Path:
         if self.version == "v3.0":
             return self.root / self.info["data_path"].format(
                 chunk_index=ep.record["data/chunk_index"], file_index=ep.record["data/file_index"])
@@ -319,7 +315,7 @@ class LeRobotDataset:
         if unknown:
             raise DatasetError(f"{self.root}: episode {ep.index}: unknown keys {unknown}; "
                                f"features are {sorted(self.features)}")
-        path = self._data_file(ep)
+        path = self.data_file(ep)
         cols = self._columns(path)
         if self.version == "v3.0":
             lo, hi = ep.record["dataset_from_index"], ep.record["dataset_to_index"]

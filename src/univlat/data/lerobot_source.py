@@ -95,7 +95,7 @@ def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor
     for (ds, i, arrays), base, tact in zip(raw_eps, baselines, frames, strict=True):
         views = np.stack([arrays[k] for k in image_keys(ds)], axis=1)  # (T, V, H, W, 3)
         info = ds.episodes[i]
-        stamp = ds._data_file(info).stat()
+        stamp = ds.data_file(info).stat()
         episodes.append(Episode(
             instruction=info.tasks[0] if info.tasks else "",
             state=arrays[keys.state].astype(np.float32),

@@ -38,7 +38,7 @@ AUX_PREFIX = "tactile_aux."
 
 
 class TactileAux(nn.Module):
-    """Predictors + EMA teachers + (for the multimodal-input ablation) nothing else trainable."""
+    """Training-only modules: the future-latent predictors and the EMA teachers."""
 
     def __init__(self, cfg: PolicyConfig, head: FlowMatchingActionHead,
                  tactile: TactilePathway | None, visual_dim: int) -> None:
@@ -248,38 +248,31 @@ class UniVLaTPolicy(nn.Module):
                 mons.update(collapse_monitors(preds[m].detach()[valid], f"monitor/pred_{m}"))
         return losses, mons
 
+    def _teachers(self) -> list[tuple[str, EMATeacher, nn.Module]]:
+        """(modality, EMA teacher, online encoder it follows) for each teacher built."""
+        aux, out = self.tactile_aux, []
+        if aux is not None and hasattr(aux, "tactile_target"):
+            out.append(("tactile", aux.tactile_target, self.tactile.spatial))
+        if aux is not None and hasattr(aux, "state_target"):
+            out.append(("proprio", aux.state_target, self.action_head.state_encoder))
+        return out
+
     @torch.no_grad()
     def update_teachers(self) -> None:
         """EMA step of the tactile and proprio teachers; call once per optimiser step."""
-        if self.tactile_aux is None:
-            return
-        decay = self.cfg.prediction.ema_decay
-        if hasattr(self.tactile_aux, "tactile_target"):
-            self.tactile_aux.tactile_target.update(self.tactile.spatial, decay)
-        if hasattr(self.tactile_aux, "state_target"):
-            self.tactile_aux.state_target.update(self.action_head.state_encoder, decay)
+        for _, teacher, online in self._teachers():
+            teacher.update(online, self.cfg.prediction.ema_decay)
 
     @torch.no_grad()
     def reset_teachers(self) -> None:
         """Make each EMA teacher an exact copy of its online encoder (after loading weights)."""
-        if self.tactile_aux is None:
-            return
-        if hasattr(self.tactile_aux, "tactile_target"):
-            self.tactile_aux.tactile_target.module.load_state_dict(self.tactile.spatial.state_dict())
-        if hasattr(self.tactile_aux, "state_target"):
-            self.tactile_aux.state_target.module.load_state_dict(
-                self.action_head.state_encoder.state_dict())
+        for _, teacher, online in self._teachers():
+            teacher.module.load_state_dict(online.state_dict())
 
     @torch.no_grad()
     def teacher_distances(self) -> dict[str, torch.Tensor]:
-        d = {}
-        if self.tactile_aux is not None and hasattr(self.tactile_aux, "tactile_target"):
-            d["monitor/ema_dist_tactile"] = self.tactile_aux.tactile_target.distance(
-                self.tactile.spatial)
-        if self.tactile_aux is not None and hasattr(self.tactile_aux, "state_target"):
-            d["monitor/ema_dist_proprio"] = self.tactile_aux.state_target.distance(
-                self.action_head.state_encoder)
-        return d
+        return {f"monitor/ema_dist_{m}": teacher.distance(online)
+                for m, teacher, online in self._teachers()}
 
     # -- deployment ------------------------------------------------------------------------------
     @torch.no_grad()
