@@ -1,0 +1,191 @@
+"""The simulated G1 with whole-body skin, stepped at the robot's control rate.
+
+Physics runs at 500 Hz, the skin is sampled at 100 Hz (raw per-device uint8 counts, as the
+garment's driver delivers them), the policy acts at 50 Hz through the motion decoder. An
+observation carries exactly the keys of a real G1 recording (`observation.state`,
+`observation.tactile.<device>`, `observation.images.ego_view_left/right`), so whatever drives
+the real robot drives this.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from univlat.sim.decoder import MotionDecoder, proprio46
+from univlat.sim.robot import PHYSICS_DT, RobotHandles, RobotOptions, build_robot_spec
+from univlat.sim.skin import ADCModel, SkinSensor, add_skin
+from univlat.sim.tasks.base import Task
+from univlat.tactile.layout import SkinLayout, jq_garment
+
+log = logging.getLogger(__name__)
+CONTROL_HZ = 50
+SKIN_HZ = 100
+VIEW_NAMES = ("ego_view_left", "ego_view_right")
+
+
+@dataclass
+class SimSettings:
+    camera: bool = True
+    camera_size: tuple[int, int] = (64, 64)
+    camera_every: int = 1  # render every n-th control step (the rest repeat the last frame)
+    skin: bool = True
+    adc: ADCModel = field(default_factory=ADCModel)
+    layout: SkinLayout | None = None  # default: the JQ garment
+
+
+class G1SkinEnv:
+    physics_per_control = round(1.0 / (CONTROL_HZ * PHYSICS_DT))  # 10
+    physics_per_skin = round(1.0 / (SKIN_HZ * PHYSICS_DT))  # 5
+
+    def __init__(self, task: Task, settings: SimSettings | None = None) -> None:
+        self.task = task
+        self.settings = settings or SimSettings()
+        self.layout = self.settings.layout or jq_garment()
+        self.model: mujoco.MjModel | None = None
+        self.data: mujoco.MjData | None = None
+        self._renderer: mujoco.Renderer | None = None
+        self.params: dict[str, Any] = {}
+
+    # ---------------------------------------------------------------- episode
+    def reset(self, seed: int) -> dict[str, Any]:
+        rng = np.random.default_rng(seed)
+        self.rng = rng
+        self.seed = seed
+        self.params = self.task.sample(rng)
+        spec = build_robot_spec(RobotOptions(camera_size=self.settings.camera_size))
+        meshes = add_skin(spec, self.layout) if self.settings.skin else []
+        self.task.build(spec, self.params)
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.handles = RobotHandles.resolve(self.model)
+        self.skin = (SkinSensor(self.model, self.layout, meshes, self.settings.adc, seed=seed)
+                     if self.settings.skin else None)
+        self.decoder = MotionDecoder(self.model, self.handles, 1.0 / CONTROL_HZ)
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[self.handles.qpos] = self.decoder.q_nominal
+        d.ctrl[self.handles.actuators] = self.decoder.q_nominal
+        if self.skin is not None:
+            self.skin.new_episode(rng)
+        self.task.reset(self, self.params, rng)
+        mujoco.mj_forward(m, d)
+        self.decoder.reset_state(d.qpos[self.handles.base_qpos].copy())
+        self.step_index = 0
+        self.skin_times: list[float] = []
+        self.skin_frames: list[dict[str, np.ndarray]] = []
+        self._views: np.ndarray | None = None
+        self._sample_skin()
+        return self.observation()
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    @property
+    def max_steps(self) -> int:
+        return round(self.task.duration_s * CONTROL_HZ)
+
+    def step(self, token: np.ndarray) -> dict[str, Any]:
+        """Apply one motion token for one control period (20 ms)."""
+        m, d = self.model, self.data
+        self.decoder.command(token, d)
+        for i in range(self.physics_per_control):
+            self.task.before_physics_step(self)
+            self.decoder.apply(d, PHYSICS_DT)
+            mujoco.mj_step(m, d)
+            if (i + 1) % self.physics_per_skin == 0:
+                self._sample_skin()
+        self.step_index += 1
+        self.task.after_control_step(self)
+        return self.observation()
+
+    def _sample_skin(self) -> None:
+        if self.skin is None:
+            return
+        self.skin_frames.append(self.skin.read(self.data))
+        self.skin_times.append(self.time)
+
+    # ---------------------------------------------------------------- observation
+    def observation(self) -> dict[str, Any]:
+        obs: dict[str, Any] = {
+            "timestamp": self.time,
+            "task": self.task.instruction,
+            "observation.state": proprio46(self.model, self.data, self.handles),
+        }
+        if self.skin_frames:
+            for dev, frame in self.skin_frames[-1].items():
+                obs[f"observation.tactile.{dev}"] = frame
+        if self.settings.camera:
+            if self._views is None or self.step_index % self.settings.camera_every == 0:
+                self._views = self.render_views()
+            for name, img in zip(VIEW_NAMES, self._views, strict=True):
+                obs[f"observation.images.{name}"] = img
+        return obs
+
+    def render_views(self, size: tuple[int, int] | None = None) -> np.ndarray:
+        """(2, H, W, 3) uint8 stereo head-camera views."""
+        h, w = size or self.settings.camera_size
+        if self._renderer is None or (self._renderer.height, self._renderer.width) != (h, w):
+            os.environ.setdefault("MUJOCO_GL", "egl")
+            if self._renderer is not None:
+                self._renderer.close()
+            self._renderer = mujoco.Renderer(self.model, h, w)
+        views = []
+        for name in VIEW_NAMES:
+            self._renderer.update_scene(self.data, camera=name)
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            views.append(self._renderer.render())
+        return np.stack(views)
+
+    def render_overview(self, size: tuple[int, int] = (240, 320)) -> np.ndarray:
+        """(H, W, 3) third-person view for videos and image strips."""
+        if self._renderer is None or (self._renderer.height, self._renderer.width) != size:
+            os.environ.setdefault("MUJOCO_GL", "egl")
+            if self._renderer is not None:
+                self._renderer.close()
+            self._renderer = mujoco.Renderer(self.model, *size)
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+        cam.trackbodyid = self.handles.torso
+        cam.distance, cam.azimuth, cam.elevation = 2.6, 135.0, -20.0
+        self._renderer.update_scene(self.data, camera=cam)
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        img = self._renderer.render()
+        self._views = None  # the renderer may have been resized
+        return img
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ---------------------------------------------------------------- helpers for tasks
+    def base_pose(self) -> np.ndarray:
+        """(3,) x, y, yaw of the pelvis."""
+        return self.data.qpos[self.handles.base_qpos].copy()
+
+    def base_velocity(self) -> np.ndarray:
+        return self.data.qvel[self.handles.base_qvel].copy()
+
+    def contact_force(self, body_a: int, body_b: int | None = None) -> float:
+        """Total normal force between body_a and body_b (any body when None), N."""
+        m, d = self.model, self.data
+        f6 = np.zeros(6)
+        total = 0.0
+        for i in range(d.ncon):
+            c = d.contact[i]
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            if body_a in (b1, b2) and (body_b is None or body_b in (b1, b2)):
+                mujoco.mj_contactForce(m, d, i, f6)
+                total += abs(f6[0])
+        return total

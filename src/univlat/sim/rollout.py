@@ -1,0 +1,100 @@
+"""Run one episode with any controller; the trivial controllers the success checks must fail."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from univlat.sim.decoder import TOKEN_DIM, encode_command
+from univlat.sim.env import G1SkinEnv
+from univlat.sim.tasks.base import TaskResult
+
+
+class Controller(Protocol):
+    def reset(self, env: G1SkinEnv, seed: int) -> None: ...
+
+    def __call__(self, env: G1SkinEnv, obs: dict[str, Any]) -> np.ndarray: ...
+
+
+class ExpertController:
+    """The task's scripted expert (privileged state)."""
+
+    def reset(self, env: G1SkinEnv, seed: int) -> None:
+        pass
+
+    def __call__(self, env: G1SkinEnv, obs: dict[str, Any]) -> np.ndarray:
+        return env.task.expert(env)
+
+
+class ConstantController:
+    def __init__(self, token: np.ndarray) -> None:
+        self.token = np.asarray(token, np.float32)
+
+    def reset(self, env: G1SkinEnv, seed: int) -> None:
+        pass
+
+    def __call__(self, env: G1SkinEnv, obs: dict[str, Any]) -> np.ndarray:
+        return self.token
+
+
+class RandomController:
+    """Uniform random tokens in [-1, 1), held for `hold` control steps."""
+
+    def __init__(self, hold: int = 25) -> None:
+        self.hold = hold
+
+    def reset(self, env: G1SkinEnv, seed: int) -> None:
+        self.rng = np.random.default_rng(seed + 7919)
+        self.token = np.zeros(TOKEN_DIM, np.float32)
+
+    def __call__(self, env: G1SkinEnv, obs: dict[str, Any]) -> np.ndarray:
+        if env.step_index % self.hold == 0:
+            self.token = self.rng.uniform(-1, 1, TOKEN_DIM).astype(np.float32)
+        return self.token
+
+
+def trivial_controllers() -> dict[str, Controller]:
+    """Always stand, always walk forward, random: what no task may reward."""
+    return {"stand": ConstantController(encode_command()),
+            "walk": ConstantController(encode_command(base_velocity=(0.3, 0.0, 0.0))),
+            "random": RandomController()}
+
+
+@dataclass
+class EpisodeRecord:
+    seed: int
+    params: dict[str, Any]
+    result: TaskResult
+    steps: int
+    frames: list[dict[str, Any]] = field(default_factory=list)  # observations (+ "action")
+    skin_times: np.ndarray | None = None
+    skin_frames: list[dict[str, np.ndarray]] | None = None
+    snapshots: list[np.ndarray] = field(default_factory=list)  # third-person images
+
+
+def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: bool = False,
+                snapshot_every: float = 0.0,
+                on_step: Callable[[int], None] | None = None) -> EpisodeRecord:
+    """Reset with `seed`, run until the task's timeout or `done`, evaluate."""
+    obs = env.reset(seed)
+    controller.reset(env, seed)
+    frames, snaps = [], []
+    snap_steps = round(snapshot_every * 50) if snapshot_every else 0
+    for k in range(env.max_steps):
+        action = np.asarray(controller(env, obs), np.float32)
+        if keep_frames:
+            frames.append({**obs, "action.motion_token": action})
+        if snap_steps and k % snap_steps == 0:
+            snaps.append(env.render_overview())
+        obs = env.step(action)
+        if on_step is not None:
+            on_step(k)
+        if env.task.done(env):
+            break
+    result = env.task.evaluate(env)
+    return EpisodeRecord(seed, env.params, result, env.step_index, frames,
+                         np.asarray(env.skin_times) if keep_frames else None,
+                         env.skin_frames if keep_frames else None, snaps)

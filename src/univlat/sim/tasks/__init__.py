@@ -1,0 +1,25 @@
+"""The five benchmark tasks of the paper, by short name."""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+from univlat.sim.tasks.base import Task, TaskResult
+
+TASKS: dict[str, str] = {
+    "backtap": "univlat.sim.tasks.backtap:BackTapWalking",
+    "sweeping": "univlat.sim.tasks.sweeping:TableSweeping",
+    "basket": "univlat.sim.tasks.basket:BasketLoading",
+    "hugging": "univlat.sim.tasks.hugging:HumanRobotHugging",
+    "cleanup": "univlat.sim.tasks.cleanup:ComposedCleanup",
+}
+
+
+def make_task(name: str) -> Task:
+    if name not in TASKS:
+        raise KeyError(f"unknown task {name!r}; choose from {sorted(TASKS)}")
+    module, cls = TASKS[name].split(":")
+    return getattr(import_module(module), cls)()
+
+
+__all__ = ["TASKS", "Task", "TaskResult", "make_task"]

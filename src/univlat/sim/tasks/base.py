@@ -1,0 +1,82 @@
+"""What a benchmark task is: scene props, randomisation, a scripted world, an expert, a verdict.
+
+An episode runs as
+
+    params = task.sample(rng)           # randomisation, JSON-serialisable (logged)
+    task.build(spec, params)            # add props / people to the scene, then it is compiled
+    task.reset(env, params, rng)        # initial state of props, fresh script state
+    every control step (50 Hz):
+        token = policy(obs) or task.expert(env)
+        10 x physics (500 Hz): task.before_physics_step(env); mj_step
+        task.after_control_step(env)    # bookkeeping for the verdict
+    task.evaluate(env) -> TaskResult
+
+The expert reads privileged state (true contact forces, object poses), never the skin counts
+the policy sees, so a demonstration does not teach the policy a shortcut the sensors lack.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import mujoco
+import numpy as np
+
+if TYPE_CHECKING:
+    from univlat.sim.env import G1SkinEnv
+
+
+@dataclass
+class TaskResult:
+    success: bool
+    stages: dict[str, bool] = field(default_factory=dict)  # scored stages, in order
+    reason: str = ""  # why it failed (or "ok")
+    metrics: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def stage_score(self) -> float:
+        """Share of scored stages completed, in [0, 1] (the paper's per-rollout stage term)."""
+        return sum(self.stages.values()) / len(self.stages) if self.stages else float(
+            self.success)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"success": self.success, "stages": self.stages, "reason": self.reason,
+                "stage_score": self.stage_score, "metrics": self.metrics}
+
+
+class Task(ABC):
+    name: str = ""
+    instruction: str = ""
+    duration_s: float = 30.0
+    stage_names: tuple[str, ...] = ()
+
+    @abstractmethod
+    def sample(self, rng: np.random.Generator) -> dict[str, Any]:
+        """Episode randomisation."""
+
+    def build(self, spec: mujoco.MjSpec, params: dict[str, Any]) -> None:  # noqa: B027 - optional hook
+        """Add this task's props to the robot's scene (default: nothing)."""
+
+    @abstractmethod
+    def reset(self, env: G1SkinEnv, params: dict[str, Any], rng: np.random.Generator) -> None:
+        """Initial state after compilation; clear the per-episode script and bookkeeping."""
+
+    def before_physics_step(self, env: G1SkinEnv) -> None:  # noqa: B027 - optional hook
+        """Scripted people and objects (500 Hz): forces via `xfrc_applied`, mocap targets."""
+
+    @abstractmethod
+    def expert(self, env: G1SkinEnv) -> np.ndarray:
+        """(64,) motion token from privileged state (50 Hz)."""
+
+    def after_control_step(self, env: G1SkinEnv) -> None:  # noqa: B027 - optional hook
+        """Bookkeeping for `evaluate` (50 Hz)."""
+
+    @abstractmethod
+    def evaluate(self, env: G1SkinEnv) -> TaskResult:
+        """The paper's success criteria on the finished (or timed-out) episode."""
+
+    def done(self, env: G1SkinEnv) -> bool:
+        """End early (success reached and settled, or an unrecoverable failure)."""
+        return False
