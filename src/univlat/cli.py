@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import sys
@@ -29,10 +28,9 @@ def _parse_overrides(items: list[str]) -> dict:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from univlat.config import make_config
-    from univlat.data.image_transforms import ViewTransform
     from univlat.data.normalize import Normalizer
     from univlat.data.synthetic import make_backtap_episodes
-    from univlat.data.visual_cache import cache_visual_features, default_cache_dir
+    from univlat.data.visual_cache import cache_visual_features
     from univlat.data.windows import WindowDataset
     from univlat.model.backbone import build_backbone
     from univlat.train.trainer import RunSettings, train_policy
@@ -43,32 +41,24 @@ def cmd_train(args: argparse.Namespace) -> int:
                        ("optim.seed", args.seed)):
         if value is not None:
             overrides[key] = value
-    extras: dict = {}
-    transform, cache_dir = None, None
     if args.data == ["synthetic"]:
         cfg = make_config(args.preset, args.variant, **overrides)
         episodes = make_backtap_episodes(args.episodes, seed=cfg.optim.seed, frames=args.frames)
+        encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
+        cache_visual_features(episodes, encoder, progress=not args.quiet)
+        normalizer = Normalizer.fit(episodes)
     else:
-        from univlat.data.lerobot_source import load_episodes
         from univlat.tactile.layout import load_layout
-        from univlat.tactile.preprocess import TactilePreprocessor
+        from univlat.train.inputs import layout_overrides, lerobot_training_inputs
 
         layout = load_layout(args.layout)
-        overrides.update({"tactile.region_names": list(layout.region_names),
-                          "tactile.region_dims": list(layout.feature_dims)})
-        cfg = make_config(args.preset, args.variant, **overrides)
-        pre = TactilePreprocessor(layout, deadband=args.deadband)
-        episodes = load_episodes(args.data, pre, progress=not args.quiet)
-        extras["tactile_preprocessor"] = pre.to_dict()
-        size = cfg.backbone.image_size
-        transform = ViewTransform(size=size, resize=size, train=False)
-        extras["image_transform"] = dataclasses.asdict(transform)
-        cache_dir = None if args.no_visual_cache else Path(args.cache_dir or default_cache_dir())
-    encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
-    cache_visual_features(episodes, encoder, progress=not args.quiet, transform=transform,
-                          cache_dir=cache_dir)
-    normalizer = Normalizer.fit(episodes)
-    normalizer.extras.update(extras)
+        cfg = make_config(args.preset, args.variant, **overrides, **layout_overrides(layout))
+        encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
+        cache = False if args.no_visual_cache else (Path(args.cache_dir) if args.cache_dir
+                                                    else True)
+        episodes, normalizer = lerobot_training_inputs(
+            args.data, cfg, layout, encoder, deadband=args.deadband, cache_dir=cache,
+            progress=not args.quiet)
     dataset = WindowDataset(episodes, history=cfg.tactile.history, horizon=cfg.prediction.horizon,
                             chunk=cfg.head.action_horizon, normalizer=normalizer)
     run = RunSettings(out_dir=Path(args.out), log_every=args.log_every,
@@ -248,8 +238,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _with_sim(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    from univlat.cli_sim import add_sim_commands
+
+    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+    add_sim_commands(sub, VARIANTS)
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = _with_sim(build_parser()).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")

@@ -1,5 +1,13 @@
 """A CPU-friendly simulated G1 with whole-body skin: the paper's five tasks, scripted experts,
-closed-loop evaluation. Needs the `sim` extra (MuJoCo)."""
+closed-loop evaluation. Needs the `sim` extra (MuJoCo).
+
+MuJoCo picks its OpenGL backend when it is first imported; headless offscreen rendering needs
+EGL (or OSMesa), so EGL is the default here unless MUJOCO_GL is already set.
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 try:
     import mujoco  # noqa: F401

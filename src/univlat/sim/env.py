@@ -33,7 +33,7 @@ VIEW_NAMES = ("ego_view_left", "ego_view_right")
 class SimSettings:
     camera: bool = True
     camera_size: tuple[int, int] = (64, 64)
-    camera_every: int = 1  # render every n-th control step (the rest repeat the last frame)
+    camera_every: int = 5  # the head camera runs at 10 Hz; frames are held in between
     skin: bool = True
     adc: ADCModel = field(default_factory=ADCModel)
     layout: SkinLayout | None = None  # default: the JQ garment

@@ -120,8 +120,14 @@ def build_robot_spec(options: RobotOptions | None = None) -> mujoco.MjSpec:
     spec.visual.global_.offheight = max(options.camera_size[0], 240)
     spec.visual.global_.offwidth = max(options.camera_size[1], 320)
     world = spec.worldbody
+    # a checkered floor: walking shows as optic flow in the head camera and in videos
+    spec.add_texture(name="floor", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                     builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
+                     rgb1=[0.42, 0.46, 0.5], rgb2=[0.3, 0.33, 0.37])
+    floor_mat = spec.add_material(name="floor", texrepeat=[8, 8], reflectance=0.0)
+    floor_mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor"
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[20, 20, 0.1],
-                   rgba=[0.35, 0.4, 0.45, 1])
+                   material="floor")
     world.add_light(pos=[0, 0, 3], dir=[0, 0, -1], castshadow=False)
     world.add_light(pos=[2, 1, 2.5], dir=[-0.6, -0.3, -0.7], castshadow=False,
                     diffuse=[0.4, 0.4, 0.4])

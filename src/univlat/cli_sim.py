@@ -1,0 +1,121 @@
+"""`univlat sim record|eval|tasks` and `univlat bench`: the simulated G1 benchmark."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+TASK_NAMES = ("backtap", "sweeping", "basket", "hugging", "cleanup")
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected HxW like 64x64, got {text!r}") from err
+    return h, w
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from univlat.sim.record import RecordSettings, record_dataset
+
+    summary = record_dataset(args.out, RecordSettings(
+        task=args.task, episodes=args.episodes, seed=args.seed, workers=args.workers,
+        camera_size=args.camera_size, codec=args.codec, progress=not args.quiet))
+    print(f"{args.out}: {summary['kept']} demonstrations of {args.task} "
+          f"({len(summary['rejected'])} expert failures skipped)")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from univlat.sim.evaluate import EvalSettings, evaluate
+
+    out = Path(args.out or f"runs/eval/{args.task}/{Path(args.policy).name}")
+    summary = evaluate(args.policy, out, EvalSettings(
+        task=args.task, episodes=args.episodes, seed=args.seed, workers=args.workers,
+        execute=args.execute, camera_size=args.camera_size, progress=not args.quiet))
+    print(f"{args.task} / {args.policy}: success {summary['successes']}/{summary['episodes']} "
+          f"({100 * summary['success_rate']:.0f} %), stage score {summary['stage_score']:.1f}")
+    for reason in summary["failure_reasons"]:
+        print(f"  failure: {reason}")
+    print(f"log: {out / 'episodes.jsonl'}" + (f", strip: {summary['strip']}"
+                                             if "strip" in summary else ""))
+    return 0
+
+
+def cmd_tasks(args: argparse.Namespace) -> int:
+    from univlat.sim.tasks import make_task
+
+    for name in TASK_NAMES:
+        task = make_task(name)
+        print(f"{name:9s} {task.duration_s:5.0f} s  {task.instruction}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from univlat.sim.benchmark import BenchmarkSettings, format_success_table, run_benchmark
+
+    kw = {"out_dir": Path(args.out), "workers": args.workers, "progress": not args.quiet}
+    for key in ("tasks", "variants", "demos", "eval_episodes", "steps", "batch_size"):
+        value = getattr(args, key)
+        if value is not None:
+            kw[key] = tuple(value) if isinstance(value, list) else value
+    s = BenchmarkSettings.full(**kw) if args.full else BenchmarkSettings(**kw)
+    rows = run_benchmark(s)
+    print(format_success_table(rows))
+    print(f"timings (s): {json.dumps(s.timings)}")
+    print(f"results: {s.out_dir / 'results.md'}")
+    return 0
+
+
+def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]) -> None:
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    sim = sub.add_parser("sim", help="the simulated G1 with whole-body skin (MuJoCo)")
+    ssub = sim.add_subparsers(dest="sim_command", required=True)
+
+    r = ssub.add_parser("record", help="record scripted expert demonstrations as a LeRobot "
+                        "dataset (the keys of a real G1 recording)", formatter_class=fmt)
+    r.add_argument("--task", required=True, choices=TASK_NAMES)
+    r.add_argument("--episodes", type=int, default=20, help="successful demonstrations to keep")
+    r.add_argument("--out", required=True, help="dataset directory (must not exist)")
+    r.add_argument("--seed", type=int, default=0, help="first episode seed")
+    r.add_argument("--workers", type=int, default=2, help="parallel simulator processes")
+    r.add_argument("--camera-size", type=_size, default=(64, 64), metavar="HxW")
+    r.add_argument("--codec", default="libsvtav1", help="video codec (libsvtav1, libx264)")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_record)
+
+    e = ssub.add_parser("eval", help="closed-loop success rate of a checkpoint (or of a "
+                        "built-in controller: expert, stand, walk, random)", formatter_class=fmt)
+    e.add_argument("--policy", required=True, help="checkpoint directory or expert|stand|walk|"
+                   "random")
+    e.add_argument("--task", required=True, choices=TASK_NAMES)
+    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("--seed", type=int, default=100_000, help="first evaluation seed")
+    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--execute", type=int, default=16, help="tokens played per predicted chunk")
+    e.add_argument("--camera-size", type=_size, default=(64, 64), metavar="HxW")
+    e.add_argument("--out", default=None, help="log directory (default runs/eval/TASK/POLICY)")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=cmd_eval)
+
+    t = ssub.add_parser("tasks", help="list the tasks")
+    t.set_defaults(func=cmd_tasks)
+
+    b = sub.add_parser("bench", help="the quick benchmark: record Back-Tap demonstrations, train "
+                       "no_tactile / tactile_no_pred / univlat, evaluate in closed loop",
+                       formatter_class=fmt)
+    b.add_argument("--out", default="runs/bench", help="output directory (resumes if present)")
+    b.add_argument("--full", action="store_true", help="all five tasks and the four main "
+                   "variants at a larger scale (hours on a CPU)")
+    b.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=None)
+    b.add_argument("--variants", nargs="+", choices=variants, default=None, metavar="VARIANT")
+    b.add_argument("--demos", type=int, default=None, help="demonstrations per task "
+                   "(quick 16, full 50)")
+    b.add_argument("--eval-episodes", type=int, default=None, help="quick 10, full 20")
+    b.add_argument("--steps", type=int, default=None, help="optimiser steps (quick 1200)")
+    b.add_argument("--batch-size", type=int, default=None, help="quick 16, full 32")
+    b.add_argument("--workers", type=int, default=2)
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=cmd_bench)

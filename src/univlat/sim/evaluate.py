@@ -1,0 +1,129 @@
+"""Closed-loop evaluation: success rate, stage score, a per-episode log and an image strip.
+
+Episodes run in worker processes, each holding one simulator and (for a checkpoint) one policy
+copy on the CPU with a single intra-op thread, so two workers use two cores without fighting.
+`policy` is a checkpoint directory or one of the built-in controllers (`expert`, `stand`,
+`walk`, `random`), which is how a task's success check is audited.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+log = logging.getLogger(__name__)
+BUILTIN = ("expert", "stand", "walk", "random")
+EVAL_SEED = 100_000  # evaluation seeds never overlap recording seeds (0, 1, ...)
+
+
+@dataclass
+class EvalSettings:
+    task: str = "backtap"
+    episodes: int = 10
+    seed: int = EVAL_SEED
+    workers: int = 2
+    execute: int = 16  # tokens played per predicted chunk
+    camera_size: tuple[int, int] = (64, 64)
+    strip_every_s: float = 3.0  # snapshot period of the image strip (first episode)
+    progress: bool = True
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _controller(policy: str, execute: int):
+    from univlat.sim.rollout import ExpertController, trivial_controllers
+
+    if policy == "expert":
+        return ExpertController()
+    if policy in BUILTIN:
+        return trivial_controllers()[policy]
+    import torch
+
+    from univlat.model.inference import ChunkPredictor
+    from univlat.sim.policy_control import PolicyController
+
+    torch.set_num_threads(1)
+    return PolicyController(ChunkPredictor.from_checkpoint(policy), execute=execute)
+
+
+def _init_worker(policy: str, s: EvalSettings) -> None:
+    from univlat.sim.env import G1SkinEnv, SimSettings
+    from univlat.sim.tasks import make_task
+
+    _WORKER["controller"] = _controller(policy, s.execute)
+    _WORKER["env"] = G1SkinEnv(make_task(s.task), SimSettings(camera_size=s.camera_size))
+
+
+def _run(seed: int, snapshot_every: float) -> dict[str, Any]:
+    from univlat.sim.rollout import run_episode
+
+    env, ctrl = _WORKER["env"], _WORKER["controller"]
+    t0 = time.perf_counter()
+    rec = run_episode(env, ctrl, seed, snapshot_every=snapshot_every)
+    row = {"seed": seed, **rec.result.to_dict(), "steps": rec.steps,
+           "sim_seconds": rec.steps / 50, "wall_seconds": time.perf_counter() - t0,
+           "params": rec.params}
+    if getattr(ctrl, "inference_seconds", None):
+        row["inference_ms_mean"] = 1000 * float(np.mean(ctrl.inference_seconds))
+    return {"row": row, "snapshots": rec.snapshots}
+
+
+def save_strip(snapshots: list[np.ndarray], path: Path, period_s: float) -> Path:
+    """Snapshots side by side with their times (PNG)."""
+    from PIL import Image, ImageDraw
+
+    h, w = snapshots[0].shape[:2]
+    strip = Image.new("RGB", (w * len(snapshots), h))
+    for i, snap in enumerate(snapshots):
+        tile = Image.fromarray(snap)
+        ImageDraw.Draw(tile).text((4, 4), f"t={i * period_s:.0f}s", fill=(255, 255, 255))
+        strip.paste(tile, (i * w, 0))
+    strip.save(path)
+    return path
+
+
+def evaluate(policy: str, out_dir: str | Path, s: EvalSettings) -> dict[str, Any]:
+    """Run `s.episodes` episodes of `s.task`; write episodes.jsonl, summary.json, strip.png."""
+    if policy not in BUILTIN and not Path(policy).exists():
+        raise FileNotFoundError(f"policy {policy!r}: not a checkpoint directory nor one of "
+                                f"{BUILTIN}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = [s.seed + i for i in range(s.episodes)]
+    rows, first_snaps = [], []
+    bar = tqdm(total=s.episodes, desc=f"eval {s.task}", unit="ep", disable=not s.progress)
+    with ProcessPoolExecutor(max(1, min(s.workers, s.episodes)), mp_context=get_context("spawn"),
+                             initializer=_init_worker, initargs=(policy, s)) as pool:
+        futures = [pool.submit(_run, seed, s.strip_every_s if i == 0 else 0.0)
+                   for i, seed in enumerate(seeds)]
+        for i, fut in enumerate(futures):
+            res = fut.result()
+            rows.append(res["row"])
+            if i == 0:
+                first_snaps = res["snapshots"]
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{len(rows)}")
+    bar.close()
+    with (out / "episodes.jsonl").open("w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    summary = {"task": s.task, "policy": policy, "episodes": len(rows),
+               "successes": int(sum(r["success"] for r in rows)),
+               "success_rate": float(np.mean([r["success"] for r in rows])),
+               "stage_score": 100.0 * float(np.mean([r["stage_score"] for r in rows])),
+               "failure_reasons": sorted({r["reason"] for r in rows if not r["success"]})}
+    if first_snaps:
+        summary["strip"] = str(save_strip(first_snaps, out / "strip.png", s.strip_every_s))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    log.info("%s / %s: %d/%d successful", s.task, policy, summary["successes"], len(rows))
+    return summary

@@ -1,0 +1,83 @@
+"""Drive the simulator with a trained policy, as the robot-side loop drives the real G1.
+
+Per control step: raw skin counts -> the checkpoint's own preprocessing (baseline from a short
+standing calibration, deadband, pooling, region scale) -> a rolling 4-frame history; every
+`execute` steps a new chunk is predicted from the current observation and its first `execute`
+tokens are played open-loop (synchronous; latency compensation belongs to the deployment
+scheduler).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+import torch
+
+from univlat.model.inference import ChunkPredictor
+from univlat.sim.decoder import encode_command
+from univlat.sim.env import VIEW_NAMES, G1SkinEnv
+from univlat.tactile.preprocess import estimate_baseline
+
+
+class PolicyController:
+    def __init__(self, predictor: ChunkPredictor, execute: int = 16,
+                 calibration_steps: int = 10) -> None:
+        horizon = predictor.policy.cfg.head.action_horizon
+        if not 1 <= execute <= horizon:
+            raise ValueError(f"execute: expected 1..{horizon} (the chunk length), got {execute}")
+        self.predictor, self.execute, self.calibration_steps = predictor, execute, calibration_steps
+        self.preprocessor = predictor.tactile_preprocessor
+        self.uses_tactile = predictor.policy.tactile is not None
+        if self.uses_tactile and self.preprocessor is None:
+            raise ValueError("checkpoint has a tactile pathway but no saved skin preprocessing "
+                             "(normalization.json extras 'tactile_preprocessor')")
+        self.history_len = predictor.policy.cfg.tactile.history
+        self.instruction: str | None = None
+
+    def reset(self, env: G1SkinEnv, seed: int) -> None:
+        self.generator = torch.Generator().manual_seed(seed)
+        self.raw: list[dict[str, np.ndarray]] = []
+        self.baseline: dict[str, np.ndarray] | None = None
+        self.history: deque[np.ndarray] = deque(maxlen=self.history_len)
+        self.chunk: np.ndarray | None = None
+        self.cursor = 0
+        self.instruction = env.task.instruction
+        self.inference_seconds: list[float] = []
+
+    def _features(self, obs: dict[str, Any]) -> np.ndarray | None:
+        if self.preprocessor is None:
+            return None
+        frames = {d: obs[f"observation.tactile.{d}"] for d in self.preprocessor.layout.device_names}
+        if self.baseline is None:
+            self.raw.append(frames)
+            if len(self.raw) < self.calibration_steps:
+                return None
+            self.baseline = {d: estimate_baseline(np.stack([f[d] for f in self.raw]),
+                                                  self.calibration_steps)
+                             for d in frames}
+        return np.asarray(self.preprocessor(frames, self.baseline), np.float32)
+
+    def __call__(self, env: G1SkinEnv, obs: dict[str, Any]) -> np.ndarray:
+        feat = self._features(obs)
+        if self.preprocessor is not None and feat is None:
+            return encode_command()  # stand still while the skin baseline is calibrated
+        if feat is not None:
+            if not self.history:
+                self.history.extend([feat] * self.history_len)  # pad like the training windows
+            else:
+                self.history.append(feat)
+        if self.chunk is None or self.cursor >= self.execute:
+            t0 = time.perf_counter()
+            o = {"instruction": self.instruction, "state": obs["observation.state"],
+                 "images": np.stack([obs[f"observation.images.{v}"] for v in VIEW_NAMES])}
+            if self.uses_tactile:
+                o["tactile"] = np.stack(self.history)
+            self.chunk = self.predictor.predict([o], generator=self.generator)[0]
+            self.cursor = 0
+            self.inference_seconds.append(time.perf_counter() - t0)
+        token = self.chunk[self.cursor]
+        self.cursor += 1
+        return token

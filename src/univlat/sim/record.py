@@ -1,0 +1,154 @@
+"""Scripted demonstrations -> a LeRobot v3.0 dataset with exactly the keys of a real recording.
+
+Episodes run in parallel worker processes (one simulator each); the parent writes them in seed
+order through the atomic LeRobot writer, so a failed or interrupted recording leaves nothing
+half-written. Only episodes the expert completes successfully are kept (the paper's retained
+demonstrations); seeds are drawn until `episodes` are kept or `max_attempts` are spent.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import closing
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from univlat.data.lerobot import DatasetError, LeRobotWriter
+from univlat.sim.env import CONTROL_HZ, VIEW_NAMES, G1SkinEnv, SimSettings
+from univlat.sim.rollout import ExpertController, run_episode
+from univlat.sim.tasks import make_task
+from univlat.tactile.layout import jq_garment
+from univlat.tactile.preprocess import latest_sample_index
+
+log = logging.getLogger(__name__)
+STATE_KEY, ACTION_KEY = "observation.state", "action.motion_token"
+
+
+@dataclass
+class RecordSettings:
+    task: str = "backtap"
+    episodes: int = 20
+    seed: int = 0
+    workers: int = 2
+    camera_size: tuple[int, int] = (64, 64)
+    codec: str = "libsvtav1"
+    max_attempts: int | None = None  # default: 2 x episodes
+    progress: bool = True
+    sim: dict[str, Any] = field(default_factory=dict)  # extra SimSettings fields
+
+
+def episode_arrays(task: str, seed: int, camera_size: tuple[int, int],
+                   sim: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run the expert once; per-frame arrays on the 50 Hz grid (skin resampled from 100 Hz by
+    latest sample, as the real recorder does), plus the verdict."""
+    env = G1SkinEnv(make_task(task), SimSettings(camera_size=camera_size, **(sim or {})))
+    try:
+        rec = run_episode(env, ExpertController(), seed, keep_frames=True)
+    finally:
+        env.close()
+    frames = rec.frames
+    grid = np.arange(len(frames)) / CONTROL_HZ
+    idx, _ = latest_sample_index(rec.skin_times, grid)
+    out: dict[str, Any] = {
+        STATE_KEY: np.stack([f[STATE_KEY] for f in frames]).astype(np.float32),
+        ACTION_KEY: np.stack([f[ACTION_KEY] for f in frames]).astype(np.float32),
+        **{f"observation.tactile.{d}": np.stack([rec.skin_frames[i][d] for i in idx])
+           for d in rec.skin_frames[0]},
+        **{f"observation.images.{v}": np.stack([f[f"observation.images.{v}"] for f in frames])
+           for v in VIEW_NAMES},
+    }
+    return {"seed": seed, "success": rec.result.success, "reason": rec.result.reason,
+            "params": rec.params, "instruction": env.task.instruction, "arrays": out}
+
+
+def _features(first: dict[str, np.ndarray]) -> dict[str, dict]:
+    feats = {}
+    for key, arr in first.items():
+        if key.startswith("observation.images."):
+            feats[key] = {"dtype": "video", "shape": list(arr.shape[1:]),
+                          "names": ["height", "width", "channel"]}
+        else:
+            feats[key] = {"dtype": str(arr.dtype), "shape": list(arr.shape[1:]), "names": None}
+    return feats
+
+
+def _worker_init() -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _episodes(s: RecordSettings, seeds: list[int]) -> Iterator[dict[str, Any]]:
+    """Expert episodes in seed order; in this process for one worker, else a spawn pool."""
+    if s.workers <= 1:
+        for seed in seeds:
+            yield episode_arrays(s.task, seed, s.camera_size, s.sim)
+        return
+    with ProcessPoolExecutor(s.workers, mp_context=get_context("spawn"),
+                             initializer=_worker_init) as pool:
+        window = 2 * s.workers  # bounded look-ahead: memory stays at a few episodes
+        futures = [pool.submit(episode_arrays, s.task, seed, s.camera_size, s.sim)
+                   for seed in seeds[:window]]
+        nxt = window
+        try:
+            while futures:
+                ep = futures.pop(0).result()
+                if nxt < len(seeds):
+                    futures.append(pool.submit(episode_arrays, s.task, seeds[nxt],
+                                               s.camera_size, s.sim))
+                    nxt += 1
+                yield ep
+        finally:  # the consumer stopped early (enough kept, or an error): drop queued work
+            for fut in futures:
+                fut.cancel()
+
+
+def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
+    """Record `s.episodes` successful expert demonstrations of `s.task` into `out`."""
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out}: already exists; refusing to overwrite a dataset")
+    attempts = s.max_attempts or 2 * s.episodes
+    seeds = list(range(s.seed, s.seed + attempts))
+    kept, rejected = [], []
+    writer: LeRobotWriter | None = None
+    bar = tqdm(total=s.episodes, desc=f"recording {s.task}", unit="ep", disable=not s.progress)
+    try:
+        with closing(_episodes(s, seeds)) as stream:
+            for ep in stream:  # in seed order: the dataset does not depend on timing
+                if not ep["success"]:
+                    rejected.append({"seed": ep["seed"], "reason": ep["reason"]})
+                    continue
+                if writer is None:
+                    writer = LeRobotWriter(out, CONTROL_HZ, _features(ep["arrays"]),
+                                           codec=s.codec)
+                writer.add_episode(ep["arrays"], ep["instruction"])
+                kept.append({"seed": ep["seed"], "params": ep["params"]})
+                bar.update(1)
+                if len(kept) >= s.episodes:
+                    break
+        if writer is None:
+            raise DatasetError(f"task {s.task!r}: the expert succeeded in none of {attempts} "
+                               f"attempts; nothing written")
+        if len(kept) < s.episodes:
+            log.warning("%s: only %d of %d demonstrations succeeded in %d attempts", s.task,
+                        len(kept), s.episodes, attempts)
+        writer.finalize()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    finally:
+        bar.close()
+    summary = {"task": s.task, "kept": len(kept), "rejected": rejected,
+               "episodes": kept, "layout": jq_garment().name}
+    (out / "meta" / "sim_recording.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,45 @@
+"""LeRobot datasets -> everything training needs: episodes with cached visual features, the
+normaliser (carrying the skin preprocessing and view transform a deployment must reuse)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+from univlat.config import PolicyConfig
+from univlat.data.episodes import Episode
+from univlat.data.image_transforms import ViewTransform
+from univlat.data.lerobot_source import load_episodes
+from univlat.data.normalize import Normalizer
+from univlat.data.visual_cache import cache_visual_features, default_cache_dir
+from univlat.model.backbone import VisionLanguageBackbone
+from univlat.tactile.layout import SkinLayout
+from univlat.tactile.preprocess import TactilePreprocessor
+
+
+def layout_overrides(layout: SkinLayout) -> dict:
+    """Config overrides that size the tactile pathway for `layout`."""
+    return {"tactile.region_names": list(layout.region_names),
+            "tactile.region_dims": list(layout.feature_dims)}
+
+
+def lerobot_training_inputs(paths: Sequence[str | Path], cfg: PolicyConfig, layout: SkinLayout,
+                            encoder: VisionLanguageBackbone, deadband: float = 2.0,
+                            cache_dir: Path | bool | None = True, progress: bool = True
+                            ) -> tuple[list[Episode], Normalizer]:
+    """Read datasets through the one skin path, encode frames once, fit the normaliser.
+
+    `cache_dir`: True for the default on-disk feature cache, a path, or False/None for none."""
+    pre = TactilePreprocessor(layout, deadband=deadband)
+    episodes = load_episodes(paths, pre, progress=progress)
+    size = cfg.backbone.image_size
+    transform = ViewTransform(size=size, resize=size, train=False)
+    if cache_dir is True:
+        cache_dir = Path(default_cache_dir())
+    cache_visual_features(episodes, encoder, progress=progress, transform=transform,
+                          cache_dir=cache_dir or None)
+    normalizer = Normalizer.fit(episodes)
+    normalizer.extras.update({"tactile_preprocessor": pre.to_dict(),
+                              "image_transform": dataclasses.asdict(transform)})
+    return episodes, normalizer

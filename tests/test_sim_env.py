@@ -1,0 +1,175 @@
+"""Decoder stability, the observation contract, Back-Tap's success check, recording."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from univlat.sim.decoder import BASE_SCALE, TOKEN_DIM, encode_command
+from univlat.sim.env import G1SkinEnv, SimSettings
+from univlat.sim.robot import ARM_JOINTS, JOINT_NAMES, nominal_pose
+from univlat.sim.rollout import ExpertController, run_episode, trivial_controllers
+from univlat.sim.tasks import make_task
+from univlat.sim.tasks.base import Task, TaskResult
+from univlat.tactile.layout import jq_garment
+
+
+class OpenFloor(Task):
+    """No script: for decoder tests."""
+
+    name = "open_floor"
+    duration_s = 20.0
+
+    def sample(self, rng):
+        return {}
+
+    def reset(self, env, params, rng):
+        pass
+
+    def expert(self, env):
+        return encode_command()
+
+    def evaluate(self, env):
+        return TaskResult(True)
+
+
+def test_encode_command_is_the_decoders_inverse():
+    env = G1SkinEnv(OpenFloor(), SimSettings(camera=False, skin=False))
+    env.reset(0)
+    left = np.array([0.3, 0.2, -0.1, 0.4, 0.0, 0.1, 0.0])
+    token = encode_command(base_velocity=(0.3, -0.1, 0.2), waist=(0.1, 0.0, 0.05), left_arm=left)
+    assert token.shape == (TOKEN_DIM,) and np.all(np.abs(token) < 1)
+    env.decoder.command(token, env.data)
+    np.testing.assert_allclose(env.decoder.velocity, [0.3, -0.1, 0.2], atol=1e-6)
+    arm = [JOINT_NAMES.index(j) for j in ARM_JOINTS[:7]]
+    np.testing.assert_allclose(env.decoder.target[arm], nominal_pose()[arm] + left, atol=1e-5)
+    # out-of-range requests are clipped to [-1, 1), never extrapolated
+    big = encode_command(base_velocity=(5.0, 0, 0))
+    assert big[0] < 1.0 and big[0] == pytest.approx(1.0, abs=1e-5)
+    assert BASE_SCALE[0] * big[0] <= 0.6
+    with pytest.raises(ValueError, match="shape"):
+        env.decoder.command(np.zeros(20), env.data)
+    with pytest.raises(ValueError, match="non-finite"):
+        env.decoder.command(np.full(TOKEN_DIM, np.nan), env.data)
+
+
+def _random_token_run(amplitude: float, seconds: float, push: float):
+    env = G1SkinEnv(OpenFloor(), SimSettings(camera=False))
+    env.reset(0)
+    rng = np.random.default_rng(0)
+    torso = env.handles.torso
+    token = np.zeros(TOKEN_DIM)
+    track_err, peak_qvel = [], 0.0
+    for k in range(int(seconds * 50)):
+        if k % 50 == 0:  # a new random token every second
+            token = rng.uniform(-amplitude, amplitude, TOKEN_DIM)
+        on = (k // 100) % 2 == 1  # pushes on the torso, 2 s on / 2 s off
+        env.data.xfrc_applied[torso, :3] = [push, push / 2, 0.0] if on else 0.0
+        env.step(token)
+        q = env.data.qpos[env.handles.qpos]
+        peak_qvel = max(peak_qvel, float(np.abs(env.data.qvel).max()))
+        if k % 50 > 25:  # settled part of each hold
+            track_err.append(np.abs(q[12:] - env.decoder.target[12:]).mean())
+    return env, np.asarray(track_err), peak_qvel
+
+
+def test_decoder_stable_under_random_tokens_and_pushes():
+    # full-range tokens, 40 N pushes: arms collide with the torso, nothing may blow up
+    env, _, peak = _random_token_run(1.0, 20.0, 40.0)
+    d = env.data
+    assert np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))
+    assert d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
+    assert peak < 60.0, peak  # rad/s or m/s: no explosion
+    assert np.abs(env.decoder.base_ref[:2] - env.base_pose()[:2]).max() < 0.05
+    # collision-free amplitudes: the PD loop tracks the decoder's targets
+    _, err, _ = _random_token_run(0.3, 10.0, 20.0)
+    assert np.median(err) < 0.03, np.median(err)
+
+
+def test_observation_has_the_real_recording_keys():
+    env = G1SkinEnv(make_task("backtap"), SimSettings(camera=True, camera_size=(32, 48)))
+    obs = env.reset(3)
+    layout = jq_garment()
+    assert obs["observation.state"].shape == (46,) and obs["observation.state"].dtype == np.float32
+    np.testing.assert_allclose(obs["observation.state"][43:], [0, 0, -1], atol=1e-6)
+    np.testing.assert_allclose(obs["observation.state"][:29], nominal_pose(), atol=1e-6)
+    assert not obs["observation.state"][29:43].any()  # hand placeholders
+    for dev in layout.devices:
+        frame = obs[f"observation.tactile.{dev.name}"]
+        assert frame.shape == (dev.channels,) and frame.dtype == np.uint8
+    for view in ("ego_view_left", "ego_view_right"):
+        img = obs[f"observation.images.{view}"]
+        assert img.shape == (32, 48, 3) and img.dtype == np.uint8 and img.std() > 1
+    assert not np.array_equal(obs["observation.images.ego_view_left"],
+                              obs["observation.images.ego_view_right"])  # stereo, not a copy
+    obs2 = env.step(encode_command())
+    assert obs2["timestamp"] == pytest.approx(0.02)
+    assert len(env.skin_times) == 3  # 100 Hz skin: reset sample + two per control step
+    env.close()
+
+
+def test_backtap_expert_passes_and_trivial_policies_fail():
+    env = G1SkinEnv(make_task("backtap"), SimSettings(camera=False))
+    expert = [run_episode(env, ExpertController(), s).result.success for s in range(10)]
+    assert sum(expert) >= 9, expert
+    for name, ctrl in trivial_controllers().items():
+        wins = [run_episode(env, ctrl, s).result.success for s in range(4)]
+        assert sum(wins) == 0, (name, wins)
+
+
+class LateWalker:
+    """Walks only 1.5 s after contact: too late for the paper's 1 s criterion."""
+
+    def reset(self, env, seed):
+        self.expert = ExpertController()
+
+    def __call__(self, env, obs):
+        task = env.task
+        lag = 75
+        walk = len(task.log_contact) >= lag and task.log_contact[-lag] > 2.0
+        return encode_command(base_velocity=(0.3 if walk else 0.0, 0, 0))
+
+
+def test_backtap_late_reaction_fails_on_contact_window():
+    env = G1SkinEnv(make_task("backtap"), SimSettings(camera=False))
+    results = [run_episode(env, LateWalker(), s).result for s in range(3)]
+    assert not any(r.success for r in results)
+    assert all("release@" in r.reason or "contact@" in r.reason for r in results)
+
+
+def test_record_writes_a_valid_dataset_and_nothing_on_failure(tmp_path, monkeypatch):
+    from univlat.data.lerobot import DatasetError, LeRobotDataset
+    from univlat.data.report import validate_dataset
+    from univlat.sim.record import RecordSettings, record_dataset
+
+    out = tmp_path / "bt"
+    summary = record_dataset(out, RecordSettings(task="backtap", episodes=2, workers=2,
+                                                 camera_size=(32, 32), codec="libx264",
+                                                 progress=False))
+    assert summary["kept"] == 2
+    assert validate_dataset(out, jq_garment()) == []
+    ds = LeRobotDataset(out)
+    arrays = ds.load_episode(0)
+    assert arrays["observation.tactile.torso"].dtype == np.uint8
+    assert arrays["action.motion_token"].shape == (1500, 64)
+    assert arrays["observation.images.ego_view_left"].shape == (1500, 32, 32, 3)
+    # the skin stream was resampled onto the 50 Hz grid: the back lights during contact
+    back = jq_garment().regions[1]
+    counts = arrays["observation.tactile.torso"][:, list(back.channels)].astype(int)
+    walking = arrays["action.motion_token"][:, 0] > 0.1
+    assert counts[walking].max(axis=1).mean() > counts[~walking].max(axis=1).mean() + 20
+    import univlat.sim.record as record
+
+    real = record.episode_arrays
+
+    def failing(*args, **kw):
+        return {**real(*args, **kw), "success": False, "reason": "scripted failure"}
+
+    monkeypatch.setattr(record, "episode_arrays", failing)
+    with pytest.raises(DatasetError, match="none of"):
+        record_dataset(tmp_path / "never", RecordSettings(
+            task="backtap", episodes=1, workers=1, max_attempts=1, progress=False,
+            camera_size=(16, 16), codec="libx264"))
+    assert not (tmp_path / "never").exists()
+    assert not list(tmp_path.glob(".tmp-*"))

@@ -1,0 +1,117 @@
+"""Human-Robot Hugging: the expert hugs and lets go, trivial policies fail, each criterion bites."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from univlat.sim.env import G1SkinEnv, SimSettings
+from univlat.sim.rollout import ExpertController, run_episode, trivial_controllers
+from univlat.sim.tasks import make_task
+from univlat.sim.tasks.hugging import REACTION_S, HumanRobotHugging
+
+
+def make_env(task: HumanRobotHugging | None = None) -> G1SkinEnv:
+    return G1SkinEnv(task or HumanRobotHugging(), SimSettings(camera=False))
+
+
+class HoldOn:
+    """The expert until it would let go, then the last hug token forever."""
+
+    def reset(self, env, seed: int) -> None:
+        self.last = None
+
+    def __call__(self, env, obs) -> np.ndarray:
+        task = env.task
+        if task.disengage_t is not None and env.time >= task.disengage_t + REACTION_S - 0.03:
+            return self.last
+        self.last = task.expert(env)
+        return self.last
+
+
+class Squeeze:
+    """The expert, but it keeps tightening its arms once the hug is on."""
+
+    def reset(self, env, seed: int) -> None:
+        pass
+
+    def __call__(self, env, obs) -> np.ndarray:
+        token = env.task.expert(env)
+        if env.task.phase == "hold":
+            env.task.grip = {k: min(1.0, v + 0.01) for k, v in env.task.grip.items()}
+        return token
+
+
+class WaveHands:
+    """The expert, but it waves both wrists (0.25 rad at 2 Hz) during the hold."""
+
+    def reset(self, env, seed: int) -> None:
+        pass
+
+    def __call__(self, env, obs) -> np.ndarray:
+        token = env.task.expert(env).copy()
+        if env.task.phase == "hold":
+            token[[12, 19]] += 0.25 / 1.5 * np.sin(2 * np.pi * 2.0 * env.time)
+        return token
+
+
+def test_registry_and_participants():
+    assert isinstance(make_task("hugging"), HumanRobotHugging)
+    demo, evaluation = HumanRobotHugging(participants=(0,)), HumanRobotHugging()
+    rng = np.random.default_rng(0)
+    assert {demo.sample(rng)["participant"] for _ in range(20)} == {0}
+    assert {evaluation.sample(rng)["participant"] for _ in range(20)} == {0, 1}
+
+
+def test_expert_succeeds():
+    env = make_env()
+    results = [run_episode(env, ExpertController(), seed).result for seed in range(10)]
+    wins = sum(r.success for r in results)
+    assert wins >= 9, [r.reason for r in results]
+    ok = [r for r in results if r.success]
+    assert all(r.metrics["peak_force_n"] < 45 and r.metrics["release_s"] < 1.0 for r in ok)
+    assert {r.metrics["radius_m"] for r in results} == {0.13, 0.17}  # both participants
+
+
+@pytest.mark.parametrize("name", ["stand", "walk", "random"])
+def test_trivial_controllers_fail(name):
+    env = make_env()
+    controller = trivial_controllers()[name]
+    results = [run_episode(env, controller, seed).result for seed in range(4)]
+    assert sum(r.success for r in results) == 0, [r.reason for r in results]
+    assert all(not r.stages["embrace"] for r in results)
+
+
+def test_skin_feels_the_embrace():
+    """Both sleeves and the chest read well above baseline while the person is held."""
+    env = make_env()
+    env.reset(3)
+    task = env.task
+    while task.embrace_t is None or env.time < task.embrace_t + 1.5:
+        env.step(task.expert(env))
+        assert env.time < 20
+    frame = env.skin_frames[-1]
+    assert frame["left_arm"].max() > 30 and frame["right_arm"].max() > 30
+    device, channels = env.skin.patch_channels("chest")
+    assert frame[device][channels].max() > 25
+
+
+def test_holding_on_fails_release():
+    env = make_env(HumanRobotHugging(participants=(0,)))
+    result = run_episode(env, HoldOn(), 1).result
+    assert not result.success
+    assert result.stages["embrace"] and not result.stages["release"], result.reason
+    assert "release" in result.reason
+
+
+def test_squeezing_fails_gentle():
+    result = run_episode(make_env(), Squeeze(), 0).result
+    assert not result.success
+    assert "gentle: peak force" in result.reason
+
+
+def test_waving_fails_smooth_only():
+    result = run_episode(make_env(), WaveHands(), 0).result
+    assert not result.success
+    assert [k for k, ok in result.stages.items() if not ok] == ["smooth"], result.reason
+    assert result.metrics["hold_arm_speed"] > 1.0
