@@ -13,9 +13,10 @@ Token layout (dimensions 20..63 are reserved: accepted, ignored, zero in demonst
     z[13:20] right arm offsets, same order                   = z * 1.5
 
 The decoder low-passes joint targets (time constant 40 ms) so a jump between chunks is not a
-step into the PD loop, keeps the base reference within a 10 cm leash of the actual base (a robot
-blocked by a person does not wind up a spring), and drives a cosmetic leg gait whose phase
-advances with the commanded speed.
+step into the PD loop, integrates the commanded base velocity into the base servo reference
+every physics step (no 50 Hz steps that make a pressed forearm chatter), keeps that reference
+within a 10 cm leash of the actual base (a robot blocked by a person does not wind up a
+spring), and drives a cosmetic leg gait whose phase advances with the commanded speed.
 """
 
 from __future__ import annotations
@@ -89,10 +90,8 @@ class MotionDecoder:
         target[_WAIST] += z[3:6] * WAIST_SCALE
         target[_ARMS] += z[6:20] * ARM_SCALE
         self.target = np.clip(target, self._lo, self._hi)
-        # base: integrate the body-frame velocity into a world reference, leashed to the robot
-        vx, vy, wz = self.velocity
-        c, s = math.cos(self.base_ref[2]), math.sin(self.base_ref[2])
-        self.base_ref += np.array([vx * c - vy * s, vx * s + vy * c, wz]) * self.dt
+        # base: the reference (integrated per physics step in `apply`) is leashed to the robot
+        vx, vy, _ = self.velocity
         actual = data.qpos[self.handles.base_qpos]
         err = self.base_ref[:2] - actual[:2]
         dist = float(np.linalg.norm(err))
@@ -106,6 +105,10 @@ class MotionDecoder:
         """Write actuator controls (every physics step)."""
         alpha = physics_dt / (FILTER_TAU + physics_dt)
         self.filtered += alpha * (self.target - self.filtered)
+        # integrate the body-frame velocity every physics step: a smooth ramp, no 50 Hz steps
+        vx, vy, wz = self.velocity
+        c, s = math.cos(self.base_ref[2]), math.sin(self.base_ref[2])
+        self.base_ref += np.array([vx * c - vy * s, vx * s + vy * c, wz]) * physics_dt
         ctrl = self.filtered.copy()
         speed = math.hypot(*self.velocity[:2])
         if speed > 0.02:  # cosmetic gait

@@ -98,11 +98,18 @@ class G1SkinEnv:
         """Apply one motion token for one control period (20 ms)."""
         m, d = self.model, self.data
         self.decoder.command(token, d)
+        sensors_off = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         for i in range(self.physics_per_control):
+            sample = (i + 1) % self.physics_per_skin == 0
+            # sensors (the skin's depth maps) are evaluated only on the steps that are read
+            if sample:
+                m.opt.disableflags &= ~sensors_off
+            else:
+                m.opt.disableflags |= sensors_off
             self.task.before_physics_step(self)
             self.decoder.apply(d, PHYSICS_DT)
             mujoco.mj_step(m, d)
-            if (i + 1) % self.physics_per_skin == 0:
+            if sample:
                 self._sample_skin()
         self.step_index += 1
         self.task.after_control_step(self)

@@ -272,15 +272,29 @@ class SkinSensor:
         rng = np.random.default_rng(self.seed)
         self.gain = rng.uniform(1 - self.adc.gain_spread, 1 + self.adc.gain_spread,
                                 self.num_taxels)
-        self.baseline = {d.name: np.zeros(d.channels) for d in self.layout.devices}
+        # every device's channels side by side in one buffer: one noise draw, one clip per read
+        self._device_span, start = {}, 0
+        for dev in self.layout.devices:
+            self._device_span[dev.name] = (start, start + dev.channels)
+            start += dev.channels
+        self._total_channels = start
+        self._flat_channel = np.zeros(self.num_taxels, np.int64)
+        for dev in self.layout.devices:
+            idx = self._device_idx[dev.name]
+            self._flat_channel[idx] = self._device_span[dev.name][0] + self._channel_of[idx]
         self._rng = rng
         self._force6 = np.zeros(6)
+        self._set_baseline({d.name: np.zeros(d.channels) for d in self.layout.devices})
+
+    def _set_baseline(self, baseline: dict[str, np.ndarray]) -> None:
+        self.baseline = baseline
+        self._baseline_flat = np.concatenate([baseline[d.name] for d in self.layout.devices])
 
     def new_episode(self, rng: np.random.Generator) -> None:
         """Fresh per-channel baseline offsets and noise stream."""
         self._rng = rng
-        self.baseline = {d.name: rng.uniform(0, self.adc.baseline_max, d.channels)
-                         for d in self.layout.devices}
+        self._set_baseline({d.name: rng.uniform(0, self.adc.baseline_max, d.channels)
+                            for d in self.layout.devices})
 
     def body_forces(self, data: mujoco.MjData) -> np.ndarray:
         """(bodies,) total normal contact force on each skin-carrying body, N."""
@@ -298,28 +312,29 @@ class SkinSensor:
 
     def taxel_forces(self, data: mujoco.MjData) -> np.ndarray:
         """(taxels,) newtons pressing on each taxel, before the ADC."""
+        forces = self.body_forces(data)
+        if not forces.any():  # nothing touches the skin: skip the depth maps
+            return np.zeros(self.num_taxels)
         depth = data.sensordata[self._sensor_index]
         w = np.where(depth > self.adc.depth_eps, depth, 0.0)
-        if not w.any():
-            return np.zeros(self.num_taxels)
-        forces = self.body_forces(data)
         wsum = np.bincount(self._taxel_slot, weights=w, minlength=len(self.bodies))
         share = np.divide(forces, wsum, out=np.zeros_like(forces), where=wsum > 0)
         return w * share[self._taxel_slot]
 
     def read(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """{device: (channels,) uint8} raw counts, as the garment's driver delivers them."""
-        force = self.taxel_forces(data) * self.gain
+        raw = self._rng.standard_normal(self._total_channels)
+        raw *= self.adc.noise_std
+        raw += self._baseline_flat
+        force = self.taxel_forces(data)
         hot = np.flatnonzero(force)  # usually a handful: crosstalk only from those columns
-        signal = self._crosstalk[:, hot] @ force[hot] * self.adc.counts_per_newton
-        out = {}
-        top = float(self.layout.adc_max)
-        for dev in self.layout.devices:
-            raw = self.baseline[dev.name] + self._rng.normal(0, self.adc.noise_std, dev.channels)
-            idx = self._device_idx[dev.name]
-            np.add.at(raw, self._channel_of[idx], signal[idx])
-            out[dev.name] = np.clip(np.rint(raw), 0, top).astype(np.uint8)
-        return out
+        if hot.size:
+            signal = self._crosstalk[:, hot] @ (force[hot] * self.gain[hot])
+            raw[self._flat_channel] += signal * self.adc.counts_per_newton
+        np.rint(raw, out=raw)
+        np.clip(raw, 0, float(self.layout.adc_max), out=raw)
+        frames = raw.astype(np.uint8)
+        return {name: frames[a:b] for name, (a, b) in self._device_span.items()}
 
     def patch_channels(self, region: str) -> tuple[str, np.ndarray]:
         """(device, raw channels) of one region: where a test or an expert looks."""
