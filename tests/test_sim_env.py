@@ -6,7 +6,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from univlat.sim.decoder import BASE_SCALE, TOKEN_DIM, encode_command
+from univlat.sim.decoder import (
+    BASE_SCALE,
+    COMMAND_DIM,
+    READOUT,
+    TOKEN_DIM,
+    decode_command,
+    encode_command,
+)
 from univlat.sim.env import G1SkinEnv, SimSettings
 from univlat.sim.robot import ARM_JOINTS, JOINT_NAMES, nominal_pose
 from univlat.sim.rollout import ExpertController, run_episode, trivial_controllers
@@ -44,10 +51,16 @@ def test_encode_command_is_the_decoders_inverse():
     np.testing.assert_allclose(env.decoder.velocity, [0.3, -0.1, 0.2], atol=1e-6)
     arm = [JOINT_NAMES.index(j) for j in ARM_JOINTS[:7]]
     np.testing.assert_allclose(env.decoder.target[arm], nominal_pose()[arm] + left, atol=1e-5)
-    # out-of-range requests are clipped to [-1, 1), never extrapolated
-    big = encode_command(base_velocity=(5.0, 0, 0))
-    assert big[0] < 1.0 and big[0] == pytest.approx(1.0, abs=1e-5)
-    assert BASE_SCALE[0] * big[0] <= 0.6
+    # out-of-range requests saturate at the decoder's limits, never extrapolate
+    big = decode_command(encode_command(base_velocity=(5.0, 0, 0)))
+    assert big["base_velocity"][0] == pytest.approx(BASE_SCALE[0], abs=1e-4)
+    # like SONIC's latent, a command is spread over the whole token, not one dimension
+    walk = encode_command(base_velocity=(0.3, 0, 0))
+    assert (np.abs(walk) > 1e-3).sum() > 48
+    # directions outside the read-out change nothing
+    null = np.linalg.svd(READOUT)[2][COMMAND_DIM:]  # (44, 64) orthogonal complement
+    nudged = walk + 0.05 * null[0] / np.abs(null[0]).max()
+    np.testing.assert_allclose(decode_command(nudged)["base_velocity"], [0.3, 0, 0], atol=1e-6)
     with pytest.raises(ValueError, match="shape"):
         env.decoder.command(np.zeros(20), env.data)
     with pytest.raises(ValueError, match="non-finite"):
@@ -83,7 +96,7 @@ def test_decoder_stable_under_random_tokens_and_pushes():
     assert peak < 60.0, peak  # rad/s or m/s: no explosion
     assert np.abs(env.decoder.base_ref[:2] - env.base_pose()[:2]).max() < 0.05
     # collision-free amplitudes: the PD loop tracks the decoder's targets
-    _, err, _ = _random_token_run(0.3, 10.0, 20.0)
+    _, err, _ = _random_token_run(0.15, 10.0, 20.0)
     assert np.median(err) < 0.03, np.median(err)
 
 
@@ -157,7 +170,7 @@ def test_record_writes_a_valid_dataset_and_nothing_on_failure(tmp_path, monkeypa
     # the skin stream was resampled onto the 50 Hz grid: the back lights during contact
     back = jq_garment().regions[1]
     counts = arrays["observation.tactile.torso"][:, list(back.channels)].astype(int)
-    walking = arrays["action.motion_token"][:, 0] > 0.1
+    walking = (arrays["action.motion_token"] @ READOUT.T)[:, 0] > 0.1  # commanded vx
     assert counts[walking].max(axis=1).mean() > counts[~walking].max(axis=1).mean() + 20
     import univlat.sim.record as record
 

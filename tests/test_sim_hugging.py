@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from univlat.sim.decoder import command_to_token, token_to_command
 from univlat.sim.env import G1SkinEnv, SimSettings
 from univlat.sim.rollout import ExpertController, run_episode, trivial_controllers
 from univlat.sim.tasks import make_task
@@ -49,9 +50,11 @@ class WaveHands:
         pass
 
     def __call__(self, env, obs) -> np.ndarray:
-        token = env.task.expert(env).copy()
-        if env.task.phase == "hold":
-            token[[12, 19]] += 0.25 / 1.5 * np.sin(2 * np.pi * 2.0 * env.time)
+        token = env.task.expert(env)
+        if env.task.phase == "hold":  # wrist yaw of both arms, in command space
+            u = token_to_command(token)
+            u[[12, 19]] += 0.25 / 1.5 * np.sin(2 * np.pi * 2.0 * env.time)
+            token = command_to_token(u)
         return token
 
 

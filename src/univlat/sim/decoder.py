@@ -1,16 +1,24 @@
 """A stand-in for SONIC's motion decoder: 64-dim motion token -> base velocity, waist and arms.
 
-SONIC's real decoder is a learned network; what matters for the benchmark is that the policy
-speaks the same interface (a 64-dim token in [-1, 1) at 50 Hz) and that the mapping is fixed,
-smooth and documented, so demonstrations and rollouts mean the same thing.
+SONIC's real decoder is a learned network and its token an entangled latent: no single
+dimension means "forward speed". What matters for the benchmark is that the policy speaks the
+same interface (a 64-dim token in [-1, 1) at 50 Hz), that the mapping is fixed, smooth and
+documented, and that, as with SONIC, a policy has to get the whole token right.
 
-Token layout (dimensions 20..63 are reserved: accepted, ignored, zero in demonstrations):
+The token z is read out through a fixed orthonormal projection into a 20-dim command u
+(seeded, so every install decodes alike): u = clip(READOUT @ z, -1, 1), READOUT = 2 Q[:, :20]^T
+for a fixed random orthogonal Q (64 x 64). The 44 directions orthogonal to the read-out are
+ignored (SONIC's latent has directions the decoder barely uses, too). The command is
 
-    z[0:3]   base velocity (vx, vy [m/s], wz [rad/s])      = z * (0.6, 0.3, 0.8)
-    z[3:6]   waist (yaw, roll, pitch) offsets [rad]          = z * (0.5, 0.2, 0.4)
-    z[6:13]  left arm offsets from the nominal pose [rad]    = z * 1.5
+    u[0:3]   base velocity (vx, vy [m/s], wz [rad/s])      = u * (0.6, 0.3, 0.8)
+    u[3:6]   waist (yaw, roll, pitch) offsets [rad]          = u * (0.5, 0.2, 0.4)
+    u[6:13]  left arm offsets from the nominal pose [rad]    = u * 1.5
              (shoulder pitch, roll, yaw, elbow, wrist roll, pitch, yaw)
-    z[13:20] right arm offsets, same order                   = z * 1.5
+    u[13:20] right arm offsets, same order                   = u * 1.5
+
+`encode_command` is the exact inverse (minimum-norm token) for commands whose token stays in
+range; tokens of ordinary commands use a fraction of [-1, 1), uniform random tokens saturate
+many commands.
 
 The decoder low-passes joint targets (time constant 40 ms) so a jump between chunks is not a
 step into the PD loop, integrates the commanded base velocity into the base servo reference
@@ -37,8 +45,25 @@ FILTER_TAU = 0.04  # s
 BASE_LEASH = 0.10  # m
 _WAIST = np.array([JOINT_NAMES.index(j) for j in WAIST_JOINTS])
 _ARMS = np.array([JOINT_NAMES.index(j) for j in ARM_JOINTS])
+COMMAND_DIM = 20
+READOUT_GAIN = 2.0
+_Q, _ = np.linalg.qr(np.random.default_rng(64_20).standard_normal((TOKEN_DIM, TOKEN_DIM)))
+READOUT = READOUT_GAIN * _Q[:, :COMMAND_DIM].T  # (20, 64), rows orthogonal, norm 2
 _LEGS = np.array([i for i, j in enumerate(JOINT_NAMES) if any(p in j for p in ("hip", "knee",
                                                                                  "ankle"))])
+
+
+def command_to_token(u: np.ndarray) -> np.ndarray:
+    """(20,) command in [-1, 1] -> (64,) token (minimum norm, clipped to [-1, 1))."""
+    u = np.clip(np.asarray(u, float), -1.0, 1.0)
+    z = READOUT.T @ u / READOUT_GAIN**2
+    return np.clip(z, TOKEN_LOW, TOKEN_HIGH).astype(np.float32)
+
+
+def token_to_command(token: np.ndarray) -> np.ndarray:
+    """(64,) token -> (20,) command in [-1, 1] (what the decoder executes)."""
+    z = np.clip(np.asarray(token, float), TOKEN_LOW, TOKEN_HIGH)
+    return np.clip(READOUT @ z, -1.0, 1.0)
 
 
 def encode_command(base_velocity=(0.0, 0.0, 0.0), waist=(0.0, 0.0, 0.0),
@@ -46,19 +71,21 @@ def encode_command(base_velocity=(0.0, 0.0, 0.0), waist=(0.0, 0.0, 0.0),
     """The token that asks for these physical targets (the decoder's inverse; experts use it).
 
     `left_arm` / `right_arm` are 7 offsets in radians from the nominal pose."""
-    z = np.zeros(TOKEN_DIM, np.float32)
-    z[0:3] = np.asarray(base_velocity) / BASE_SCALE
-    z[3:6] = np.asarray(waist) / WAIST_SCALE
+    u = np.zeros(COMMAND_DIM)
+    u[0:3] = np.asarray(base_velocity) / BASE_SCALE
+    u[3:6] = np.asarray(waist) / WAIST_SCALE
     if left_arm is not None:
-        z[6:13] = np.asarray(left_arm) / ARM_SCALE
+        u[6:13] = np.asarray(left_arm) / ARM_SCALE
     if right_arm is not None:
-        z[13:20] = np.asarray(right_arm) / ARM_SCALE
-    return np.clip(z, TOKEN_LOW, TOKEN_HIGH)
+        u[13:20] = np.asarray(right_arm) / ARM_SCALE
+    return command_to_token(u)
 
 
-def arm_offsets(token: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    z = np.clip(np.asarray(token, float), TOKEN_LOW, TOKEN_HIGH)
-    return z[6:13] * ARM_SCALE, z[13:20] * ARM_SCALE
+def decode_command(token: np.ndarray) -> dict[str, np.ndarray]:
+    """Physical targets of a token: base velocity, waist and arm offsets."""
+    u = token_to_command(token)
+    return {"base_velocity": u[0:3] * BASE_SCALE, "waist": u[3:6] * WAIST_SCALE,
+            "left_arm": u[6:13] * ARM_SCALE, "right_arm": u[13:20] * ARM_SCALE}
 
 
 class MotionDecoder:
@@ -84,11 +111,11 @@ class MotionDecoder:
             raise ValueError(f"motion token: expected shape ({TOKEN_DIM},), got {z.shape}")
         if not np.all(np.isfinite(z)):
             raise ValueError("motion token contains non-finite values")
-        z = np.clip(z, TOKEN_LOW, TOKEN_HIGH)
-        self.velocity = z[0:3] * BASE_SCALE
+        u = token_to_command(z)
+        self.velocity = u[0:3] * BASE_SCALE
         target = self.q_nominal.copy()
-        target[_WAIST] += z[3:6] * WAIST_SCALE
-        target[_ARMS] += z[6:20] * ARM_SCALE
+        target[_WAIST] += u[3:6] * WAIST_SCALE
+        target[_ARMS] += u[6:20] * ARM_SCALE
         self.target = np.clip(target, self._lo, self._hi)
         # base: the reference (integrated per physics step in `apply`) is leashed to the robot
         vx, vy, _ = self.velocity
