@@ -6,6 +6,7 @@ timestamps fall in [from_timestamp, to_timestamp).
 
 from __future__ import annotations
 
+import os
 from fractions import Fraction
 from pathlib import Path
 
@@ -24,6 +25,10 @@ def _av():
 
 class VideoError(RuntimeError):
     pass
+
+
+# libsvtav1 prints its whole configuration at info level for every file it opens
+os.environ.setdefault("SVT_LOG", "1")  # errors only
 
 
 def encode_video(path: str | Path, frames: np.ndarray, fps: int, codec: str = DEFAULT_CODEC,
