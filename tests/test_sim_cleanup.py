@@ -1,0 +1,101 @@
+"""Composed Cleanup: the expert solves it, trivial controllers do not, each criterion bites.
+
+Full 180 s episodes without a camera. The expert ends after ~50 s simulated (3-4 s wall on an
+idle core); stand and walk run the whole 180 s (7-11 s wall each), so the file runs them on
+two seeds and one; more seeds of every trivial controller are in the task's report.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from univlat.sim.decoder import encode_command
+from univlat.sim.env import G1SkinEnv, SimSettings
+from univlat.sim.rollout import ExpertController, run_episode, trivial_controllers
+from univlat.sim.tasks import make_task
+from univlat.sim.tasks.cleanup import BIN_R, ComposedCleanup
+
+EXPERT_SEEDS = range(10)
+TRIVIAL_SEEDS = {"stand": (0, 1), "walk": (0,), "random": (0, 1, 2)}
+
+
+@pytest.fixture(scope="module")
+def env() -> G1SkinEnv:
+    return G1SkinEnv(ComposedCleanup(), SimSettings(camera=False))
+
+
+def test_registered_and_stages() -> None:
+    task = make_task("cleanup")
+    assert isinstance(task, ComposedCleanup)
+    assert task.stage_names == ("sweep", "lift", "carry")
+    assert task.duration_s == 180.0
+
+
+def test_expert_succeeds(env: G1SkinEnv) -> None:
+    results = [run_episode(env, ExpertController(), seed).result for seed in EXPERT_SEEDS]
+    wins = [r.success for r in results]
+    assert sum(wins) >= 0.9 * len(wins), [(r.reason, r.stages) for r in results]
+    for r in results:
+        assert list(r.stages) == ["sweep", "lift", "carry"]
+        if r.success:
+            assert r.stage_score == 1.0 and r.reason == "ok"
+            assert r.metrics["box_to_bin_m"] < BIN_R
+
+
+@pytest.mark.parametrize("name", ["stand", "walk", "random"])
+def test_trivial_controllers_fail(env: G1SkinEnv, name: str) -> None:
+    controller = trivial_controllers()[name]
+    for seed in TRIVIAL_SEEDS[name]:
+        r = run_episode(env, controller, seed).result
+        assert not r.success, (name, seed, r.reason)
+        assert r.stage_score == 0.0, (name, seed, r.stages)
+
+
+def _teleport(env: G1SkinEnv, body: int, pos: np.ndarray) -> None:
+    task = env.task
+    qadr, dadr = task._free[body]
+    env.data.qpos[qadr:qadr + 3] = pos
+    env.data.qvel[dadr:dadr + 6] = 0
+
+
+def test_rubbish_on_the_floor_fails_and_ends(env: G1SkinEnv) -> None:
+    env.reset(3)
+    task = env.task
+    _teleport(env, task.pieces[0], np.array([-0.3, 0.6, 0.05]))
+    for _ in range(100):
+        env.step(encode_command())
+        if task.done(env):
+            break
+    assert task.done(env)
+    r = task.evaluate(env)
+    assert not r.success and r.reason == "rubbish dropped outside the box"
+    assert r.stages == {"sweep": False, "lift": False, "carry": False}
+
+
+def test_box_on_the_floor_fails_and_ends(env: G1SkinEnv) -> None:
+    env.reset(4)
+    task = env.task
+    _teleport(env, task.box, np.array([0.3, -1.2, 0.1]))
+    for _ in range(100):
+        env.step(encode_command())
+        if task.done(env):
+            break
+    r = task.evaluate(env)
+    assert task.done(env) and not r.success and r.reason == "box dropped outside the bin"
+
+
+def test_box_put_in_the_bin_without_the_stages_is_no_success(env: G1SkinEnv) -> None:
+    """Sequential stages: rubbish dropped into the box after it was put in the bin by hand
+    scores nothing (the sweep must fill the box where it stands on the lower table)."""
+    env.reset(5)
+    task = env.task
+    bx, by = task.bin_xy
+    _teleport(env, task.box, np.array([bx, by, 0.2]))
+    for k, b in enumerate(task.pieces):
+        _teleport(env, b, np.array([bx + 0.05 * (k - 2), by, 0.4]))
+    for _ in range(150):
+        env.step(encode_command())
+    r = task.evaluate(env)
+    assert not r.success and r.stage_score == 0.0
+    assert r.reason.startswith("sweep")
