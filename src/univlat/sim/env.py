@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -183,6 +184,17 @@ class G1SkinEnv:
 
     def base_velocity(self) -> np.ndarray:
         return self.data.qvel[self.handles.base_qvel].copy()
+
+    def contacts_with(self, body: int) -> Iterator[tuple[int, Any, int]]:
+        """(contact index, contact, the other body) for every active contact of `body`."""
+        m, d = self.model, self.data
+        for i in range(d.ncon):
+            c = d.contact[i]
+            b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
+            if body == b1:
+                yield i, c, b2
+            elif body == b2:
+                yield i, c, b1
 
     def contact_force(self, body_a: int, body_b: int | None = None) -> float:
         """Total normal force between body_a and body_b (any body when None), N."""

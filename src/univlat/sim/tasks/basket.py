@@ -408,12 +408,8 @@ class BasketLoading(Task):
         m, d = env.model, env.data
         tau = np.zeros((2, 7))
         f6 = np.zeros(6)
-        for i in range(d.ncon):
-            c = d.contact[i]
-            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            if self.basket not in (b1, b2):
-                continue
-            other = b2 if b1 == self.basket else b1
+        for i, c, other in env.contacts_with(self.basket):
+            b1 = m.geom_bodyid[c.geom1]
             side = (0 if other in self.arm_bodies["left"] else
                     1 if other in self.arm_bodies["right"] else -1)
             if side < 0:
@@ -431,12 +427,7 @@ class BasketLoading(Task):
         m, d = env.model, env.data
         f6 = np.zeros(6)
         left = right = total = 0.0
-        for i in range(d.ncon):
-            c = d.contact[i]
-            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            if self.basket not in (b1, b2):
-                continue
-            other = b2 if b1 == self.basket else b1
+        for i, _, other in env.contacts_with(self.basket):
             if other not in self.robot_bodies:
                 continue
             mujoco.mj_contactForce(m, d, i, f6)

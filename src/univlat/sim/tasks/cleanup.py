@@ -365,12 +365,7 @@ class ComposedCleanup(Task):
         left = right = 0.0
         other = False
         rubbish = set(self.pieces)
-        for i in range(d.ncon):
-            c = d.contact[i]
-            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            if self.box not in (b1, b2):
-                continue
-            o = b2 if b1 == self.box else b1
+        for i, _, o in env.contacts_with(self.box):
             if o in rubbish or o == self.torso:  # a hug may press the box to the chest
                 continue
             mujoco.mj_contactForce(m, d, i, f6)
