@@ -112,9 +112,10 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...])
     b.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=None)
     b.add_argument("--variants", nargs="+", choices=variants, default=None, metavar="VARIANT")
     b.add_argument("--demos", type=int, default=None, help="demonstrations per task "
-                   "(quick 16, full 50)")
+                   "(quick 12, full 50)")
     b.add_argument("--eval-episodes", type=int, default=None, help="quick 10, full 20")
-    b.add_argument("--steps", type=int, default=None, help="optimiser steps (quick 1200)")
+    b.add_argument("--steps", type=int, default=None, help="optimiser steps (quick 2400, "
+                   "full 10000)")
     b.add_argument("--batch-size", type=int, default=None, help="quick 16, full 32")
     b.add_argument("--workers", type=int, default=2)
     b.add_argument("--quiet", action="store_true")

@@ -42,9 +42,9 @@ class BenchmarkSettings:
     out_dir: Path = Path("runs/bench")
     tasks: tuple[str, ...] = ("backtap",)
     variants: tuple[str, ...] = QUICK_VARIANTS
-    demos: int = 16
+    demos: int = 12
     eval_episodes: int = 10
-    steps: int = 1200
+    steps: int = 2400  # at 1200, univlat still walked off unprompted in ~3 % of chunks
     batch_size: int = 16
     lr: float = 3e-4
     preset: str = "tiny"
@@ -57,7 +57,7 @@ class BenchmarkSettings:
     @classmethod
     def full(cls, **kw) -> BenchmarkSettings:
         base = {"tasks": ALL_TASKS, "variants": FULL_VARIANTS, "demos": 50,
-                "eval_episodes": 20, "steps": 6000, "batch_size": 32}
+                "eval_episodes": 20, "steps": 10000, "batch_size": 32}
         return cls(**{**base, **kw})
 
 
