@@ -165,7 +165,7 @@ class G1SkinEnv:
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
         cam.trackbodyid = self.handles.torso
-        cam.distance, cam.azimuth, cam.elevation = 2.6, 135.0, -20.0
+        cam.distance, cam.azimuth, cam.elevation = 2.8, 100.0, -18.0  # from the side
         self._renderer.update_scene(self.data, camera=cam)
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         img = self._renderer.render()
