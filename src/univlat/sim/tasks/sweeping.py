@@ -42,7 +42,12 @@ sag at the waist and shoulder under load) are driven level and parallel to x thr
 Jacobian; the sweep starts only once they are level within 1 mm. A pass ends when every object
 lies 3 cm past the divider, when everything left has been ridden over, or when the forearm
 reaches y = -0.5 m; then the arm lifts to the ready pose and, if objects remain, the robot backs
-off (edge 0.36 m ahead), realigns left of what remains and sweeps again (at most 3 passes).
+off (edge 0.36 m ahead), realigns left of what remains and sweeps again (at most 4 passes).
+The first pass is swept with the base yawed 0.1 rad (left turn: the forearm's proximal end
+leads), so a row of pushed objects, which squeeze each other sideways along the arm, drifts
+away from the near edge rather than off it; later passes are straight, and the robot walks in
+up to 8 cm further so the farthest object still to cross lies 6 cm inside the hand's end (and
+none behind the forearm's proximal end).
 The press pose comes from a damped least-squares IK at reset (waist roll/pitch + the seven
 left-arm joints) that lays the forearm, wrist and hand capsules level and parallel to x at the
 table height, so the forearm sleeve bears the table contact and the skin tells the policy when
@@ -61,19 +66,31 @@ The episode ends early once every object has crossed and all are still (< 2 cm/s
 by the robot for 0.5 s. Stages: a forearm touched the table, then one per object that ends
 wholly across.
 
-Known weakness: the expert succeeds on 8 of seeds 0-11 and 8 of seeds 0-13 (about 60 %;
-it was 5 of 12 before the cuff), short of the 90 % it should reach. The outcome is chaotic:
-small changes (contact pairs, speed) reshuffle which seeds win without moving the rate. What
-is left is mostly drift along the arm: the pressed arm stick-slips sideways on the top (its
-line swings by about +-0.02 rad) and a pushed cup, gear or duck spins about its vertical axis
-and rolls along the sleeve toward the robot (measured: seed 8, the cup turns at ~0.5 rad/s and
-creeps 4 cm toward the near edge in 1 s) until it falls off the near edge; a card or the duck is
-sometimes still left behind after three passes. Tried and not kept (each measured on seeds
-0-11): yawing the base 0.1 / 0.2 rad so the arm's proximal end leads (no falls, but far-row
-objects are pushed out past the hand's reach: 2 and 0 of 12); a V-shaped arm (base yaw 0.1 rad,
-hand yawed back 0.2 rad; 3 of 12); ending a pass when an object nears the near edge and
-sweeping on with the base yawed (7 of 12); 0.3 object-arm friction (4 of 12); 0.08 m/s (8 of
-14); a fourth pass (8 of 14). See tests/test_sim_sweeping.py.
+Known weakness. Measured (seeds 0-39, `_expert_until_lifted` in the tests): 34 of 40 (85 %); 19
+of 0-19, 15 of 20-39; seeds 0-9: 10 of 10. Before the first-pass yaw and the walk-in it was 11
+of 0-19 (about 55 %; 5 of 12 before the cuff). What is left: an object squeezed off the near
+edge in the first pass (seeds 14, 21, 30, 33) and objects still short of the divider after four
+passes (27, 34). The outcome is chaotic: small changes reshuffle which seeds win. History,
+measured with straight passes, at most 3, and no walk-in: the pressed arm stick-slips sideways
+on the top (its line swings by about +-0.02 rad) and a pushed cup, gear or duck spins and drifts
+along the arm toward the robot until it falls off the near edge; far objects pushed out past the
+hand were left behind. Tried then and not kept (each measured on seeds 0-11 unless said): yawing
+the base 0.1 / 0.2 rad so the arm's proximal end leads (no falls, but far-row objects are pushed
+out past the hand's reach: 2 and 0 of 12); a V-shaped arm (base yaw 0.1 rad, hand yawed back 0.2
+rad; 3 of 12); ending a pass when an object nears the near edge and sweeping on with the base
+yawed (7 of 12); 0.3 object-arm friction (4 of 12); 0.08 m/s (8 of 14); a fourth pass (8 of 14).
+Then, each on seeds 0-13 (baseline 8) or 0-19 (baseline 11): torsional friction on the objects'
+table contacts (table condim 4, 1 cm: 7 of 14); rolling friction on the object-arm pairs (condim
+6, 2 mm: 7 of 14); both (4 of 20); 0.25 friction between objects (5 of 14); explicit
+sleeve-table pairs at 0.15 (5 of 14); base yaw 0.04 rad on every pass (5 of 14), on the first
+pass only (4 of 14), on the later passes only (7 of 14); 4 mm cards (10 of 20); 0.16 m/s (9 of
+20). None moves the rate beyond seed-to-seed noise; seeds 8 and 17 lose the cup in the first
+pass under every variant. Traced (seed 8): the cup there never touches the arm; the gear, pushed
+by the forearm, slides round to the cup's far side (their contact normal turns from +y to +x
+over 1.5 s), so the cup is squeezed toward the near edge and the table's 0.35 friction cannot
+hold it: a row of round objects pushed by a straight line is unstable, whatever the contact
+model.
+See tests/test_sim_sweeping.py.
 """
 
 from __future__ import annotations
@@ -102,11 +119,6 @@ CARD_SOLREF = (0.005, 1.0)
 CARD_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
 SLEEVE_CARD_FRICTION = 1.0  # the robot's own friction (MuJoCo's default), on a card
 SLEEVE_OBJECT_FRICTION = OBJECT_FRICTION  # explicit pairs: the arm's grip on the rigid objects
-TABLE_CONDIM = 3
-TABLE_TORSION = 0.005
-PAIR_CONDIM = 3
-PAIR_TORSION = 0.005
-PAIR_ROLL = 0.0001
 # a sweeping cuff over the left wrist, on the wrist capsule's axis: wrist-pitch frame, from the
 # forearm capsule's distal end (elbow frame x 0.10) to the wrist-yaw joint; wrist-yaw frame,
 # from that joint to the hand capsule's proximal end (x 0.07)
@@ -131,7 +143,11 @@ LEVEL_LIMIT = 0.3  # rad: most the leveller may add to any joint of the press po
 SWEEP_SPEED = 0.12  # m/s
 SWEEP_END_Y = -0.5  # m: a pass ends when the forearm reaches this world y ...
 CROSS_MARGIN = 0.03  # m: ... or every object is this far past the divider's far edge
-MAX_PASSES = 3
+MAX_PASSES = 4
+REACH_SHIFT_MAX = 0.08  # m: on a later pass the robot walks in up to this much further, so
+# objects pushed out toward the far side of the table lie under the hand, not beyond it
+SWEEP_YAW = (0.1, 0.0)  # rad, per pass (the last repeats): base yaw; > 0: the proximal end leads
+HAND_MARGIN = 0.06  # m: the farthest object's centre stays this far inside the hand's end
 RETREAT_EDGE = 0.36  # m: table edge ahead of the pelvis between passes (arm off the table)
 READY_LIFT = 0.04  # m: the ready pose's forearm height above the press pose
 READY_FLEX = 1.1  # rad of extra elbow flexion in the ready pose (hand up)
@@ -341,8 +357,7 @@ class TableSweeping(Task):
         table = spec.worldbody.add_body(name="table", pos=[xc, 0, h - TABLE_THICK / 2])
         table.add_geom(name="table_top", type=g.mjGEOM_BOX,
                        size=[TABLE_DEPTH / 2, TABLE_HALF_WIDTH, TABLE_THICK / 2],
-                       friction=[TABLE_FRICTION, TABLE_TORSION, 0.0001], priority=2,
-                       condim=TABLE_CONDIM,
+                       friction=[TABLE_FRICTION, 0.005, 0.0001], priority=2, condim=3,
                        solref=TABLE_SOLREF, solmix=50.0, rgba=[0.82, 0.74, 0.62, 1])
         leg_h = (h - TABLE_THICK) / 2
         for sx in (-1, 1):
@@ -363,9 +378,9 @@ class TableSweeping(Task):
             for k, geom in enumerate(spec.body(f"obj_{name}").geoms):
                 geom.name = f"obj_{name}_{k}"
                 for arm in _ARM_GEOMS:
-                    spec.add_pair(geomname1=geom.name, geomname2=arm, condim=PAIR_CONDIM,
+                    spec.add_pair(geomname1=geom.name, geomname2=arm, condim=3,
                                   friction=[SLEEVE_OBJECT_FRICTION] * 2
-                                  + [PAIR_TORSION, PAIR_ROLL, PAIR_ROLL])
+                                  + [0.005, 0.0001, 0.0001])
         for card in ("ic_card", "cardboard_card"):
             for arm in _ARM_GEOMS:
                 spec.add_pair(geomname1=f"{card}_geom", geomname2=arm, condim=3,
@@ -424,6 +439,8 @@ class TableSweeping(Task):
         self.raise_path = [(0.0, np.zeros(len(_IK_JOINTS))), (0.5, _LIFT_BACK), (1.0, _FOLD),
                            (1.8, self.q_up)]
         self.forearm_dy = ik.forearm_y(self.q_press)  # forearm axis y, robot frame
+        pts = ik._points(self.q_press)
+        self.hand_x = float(max(pts[4][0], pts[5][0]))  # the hand capsule's far end, robot x
         jac = ik.level_jacobian(self.q_press, xe)
         weight = np.ones(len(jac))
         weight[-1] = 10.0  # the leveller keeps the mean height: the force loop owns it
@@ -510,15 +527,23 @@ class TableSweeping(Task):
                 self._next("align", t)
         elif self.phase == "align":  # left of every object still to cross
             pos, todo = self.object_pos(env), ~self.crossed(env, margin=CROSS_MARGIN)
-            y_obj = max(p[1] + FOOTPRINT[n] for p, n, k in zip(pos, OBJECT_NAMES, todo,
-                                                               strict=True) if k)
-            y_goal = y_obj + 0.06 + CAPSULE_R - self.forearm_dy
+            yaw_goal = SWEEP_YAW[min(self.passes, len(SWEEP_YAW) - 1)]
+            x_work, tan = self.edge - WORK_EDGE, np.tan(yaw_goal)
+            y_goal = max(p[1] + FOOTPRINT[n] - tan * (p[0] - x_work)
+                         for p, n, k in zip(pos, OBJECT_NAMES, todo, strict=True) if k)
+            y_goal += 0.06 + CAPSULE_R - self.forearm_dy / np.cos(yaw_goal)
             vy = float(np.clip(2.5 * (y_goal - y), -0.25, 0.25))
             if abs(y_goal - y) < 0.01:
                 self.y_goal = y_goal
+                self.x_goal = self.edge - WORK_EDGE
+                if self.passes and REACH_SHIFT_MAX > 0:
+                    xs = [p[0] for p, k in zip(pos, todo, strict=True) if k]
+                    far = max(xs) - (self.x_goal + self.hand_x - HAND_MARGIN)
+                    near = min(xs) - 0.05 - (self.x_goal + PUSHER_X)
+                    self.x_goal += float(np.clip(min(far, near), 0.0, REACH_SHIFT_MAX))
                 self._next("approach", t)
         elif self.phase == "approach":
-            x_goal = self.edge - WORK_EDGE
+            x_goal = self.x_goal
             vx = float(np.clip(2.5 * (x_goal - x), -0.25, 0.25))
             vy = float(np.clip(2.5 * (self.y_goal - y), -0.1, 0.1))
             if abs(x_goal - x) < 0.008:
@@ -558,8 +583,11 @@ class TableSweeping(Task):
             if abs(x_goal - x) < 0.01:
                 self.pressed_steps = 0
                 self._next("align", t)
+        wz, yaw_goal = 0.0, SWEEP_YAW[min(self.passes, len(SWEEP_YAW) - 1)]
+        if any(SWEEP_YAW) and self.phase != "raise":
+            wz = float(np.clip(3.0 * (yaw_goal - yaw), -0.3, 0.3))
         c, s_ = np.cos(yaw), np.sin(yaw)
-        v_body = (c * vx + s_ * vy, -s_ * vx + c * vy, 0.0)
+        v_body = (c * vx + s_ * vy, -s_ * vx + c * vy, wz)
         return encode_command(base_velocity=v_body, waist=(0.0, arm[0], arm[1]),
                               left_arm=arm[2:], right_arm=tuck)
 
