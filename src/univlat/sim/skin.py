@@ -249,8 +249,12 @@ class SkinSensor:
         cell_of = np.concatenate(taxel_cell)
         body_of = np.concatenate(taxel_body)
         self.bodies = np.unique(body_of)
-        self._body_slot = {int(b): i for i, b in enumerate(self.bodies)}
-        self._taxel_slot = np.array([self._body_slot[int(b)] for b in body_of])
+        body_slot = {int(b): i for i, b in enumerate(self.bodies)}
+        self._taxel_slot = np.array([body_slot[int(b)] for b in body_of])
+        self._slot_of_body = np.full(m.nbody, -1, np.int64)  # body id -> slot, -1 if no skin
+        self._slot_of_body[self.bodies] = np.arange(len(self.bodies))
+        self._slot_of_body = self._slot_of_body.tolist()  # plain lists: fast scalar lookups
+        self._body_of_geom = np.asarray(m.geom_bodyid, np.int64).tolist()
         # taxel order -> (device, raw channel); crosstalk in region-cell space
         self.num_taxels = len(region_of)
         self._device_of = []
@@ -282,7 +286,9 @@ class SkinSensor:
         for dev in self.layout.devices:
             idx = self._device_idx[dev.name]
             self._flat_channel[idx] = self._device_span[dev.name][0] + self._channel_of[idx]
+        self._crosstalk_rows = np.ascontiguousarray(self._crosstalk.T)  # row i: taxel i's spread
         self._rng = rng
+        self._noise_left = 0
         self._force6 = np.zeros(6)
         self._set_baseline({d.name: np.zeros(d.channels) for d in self.layout.devices})
 
@@ -293,20 +299,20 @@ class SkinSensor:
     def new_episode(self, rng: np.random.Generator) -> None:
         """Fresh per-channel baseline offsets and noise stream."""
         self._rng = rng
+        self._noise_left = 0
         self._set_baseline({d.name: rng.uniform(0, self.adc.baseline_max, d.channels)
                             for d in self.layout.devices})
 
     def body_forces(self, data: mujoco.MjData) -> np.ndarray:
         """(bodies,) total normal contact force on each skin-carrying body, N."""
-        m = self.model
         out = np.zeros(len(self.bodies))
+        slot_of, geom_body = self._slot_of_body, self._body_of_geom
         for i in range(data.ncon):
             c = data.contact[i]
-            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            slot = self._body_slot.get(int(b1), self._body_slot.get(int(b2)))
-            if slot is None:
+            slot = max(slot_of[geom_body[c.geom1]], slot_of[geom_body[c.geom2]])
+            if slot < 0:
                 continue
-            mujoco.mj_contactForce(m, data, i, self._force6)
+            mujoco.mj_contactForce(self.model, data, i, self._force6)
             out[slot] += abs(self._force6[0])
         return out
 
@@ -323,13 +329,16 @@ class SkinSensor:
 
     def read(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """{device: (channels,) uint8} raw counts, as the garment's driver delivers them."""
-        raw = self._rng.standard_normal(self._total_channels)
-        raw *= self.adc.noise_std
-        raw += self._baseline_flat
+        if self._noise_left == 0:  # noise drawn in blocks: one generator call per second
+            self._noise = self._rng.standard_normal((100, self._total_channels))
+            self._noise *= self.adc.noise_std
+            self._noise_left = len(self._noise)
+        self._noise_left -= 1
+        raw = self._noise[self._noise_left] + self._baseline_flat
         force = self.taxel_forces(data)
-        hot = np.flatnonzero(force)  # usually a handful: crosstalk only from those columns
+        hot = np.flatnonzero(force)  # usually a handful: crosstalk only from those taxels
         if hot.size:
-            signal = self._crosstalk[:, hot] @ (force[hot] * self.gain[hot])
+            signal = (force[hot] * self.gain[hot]) @ self._crosstalk_rows[hot]
             raw[self._flat_channel] += signal * self.adc.counts_per_newton
         np.rint(raw, out=raw)
         np.clip(raw, 0, float(self.layout.adc_max), out=raw)
