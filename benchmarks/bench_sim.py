@@ -3,8 +3,10 @@ the skin's overhead as a ratio to bare physics, and demonstrations per minute pe
 
 Configurations are interleaved round by round (this machine is noisy) and each figure is the
 median over rounds. "Bare" runs the same task script, expert and decoder without the skin
-sensors; the skin ratio is wall(skin) / wall(bare). Demonstrations per minute assume one
-simulator per core (`--workers`) and include the 10 Hz stereo camera the recordings carry.
+sensors (the torso keeps its capsule collider then, so episodes may end at other times); the
+skin ratio is therefore taken per simulated second: rate(bare) / rate(skin). Demonstrations
+per minute assume one simulator per core (`--workers`) and include the 10 Hz stereo camera
+the recordings carry.
 
 usage: python benchmarks/bench_sim.py [--rounds 3] [--tasks backtap sweeping ...]
 """
@@ -57,12 +59,14 @@ def main() -> None:
                 walls[name].append(wall)
                 sims[name].append(sim)
         med = {c: statistics.median(walls[c]) for c in args.configs}
+        rate = {c: statistics.median(s / w for s, w in zip(sims[c], walls[c], strict=True))
+                for c in args.configs}
         for c in args.configs:
-            rate = statistics.median(s / w for s, w in zip(sims[c], walls[c], strict=True))
-            print(f"{task:9s} {c:22s} {rate:14.1f} {med[c]:11.2f}")
-        if "bare physics" in med and "skin" in med:
-            print(f"{task:9s} skin overhead: {med['skin'] / med['bare physics']:.2f}x bare "
-                  f"physics (goal <= 1.25x)")
+            print(f"{task:9s} {c:22s} {rate[c]:14.1f} {med[c]:11.2f}")
+        if "bare physics" in rate and "skin" in rate:
+            # per simulated second: without the skin an episode may end earlier (or later)
+            print(f"{task:9s} skin overhead: {rate['bare physics'] / rate['skin']:.2f}x bare "
+                  f"physics per simulated second (goal <= 1.25x)")
         if "skin + camera 10 Hz" in med:
             per_min = 60.0 * args.workers / med["skin + camera 10 Hz"]
             print(f"{task:9s} demonstrations per minute ({args.workers} workers, camera 10 Hz): "
