@@ -251,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")
-    for noisy in ("transformers", "accelerate", "huggingface_hub"):
+    for noisy in ("transformers", "accelerate", "huggingface_hub", "OpenGL"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     try:
         return args.func(args)
