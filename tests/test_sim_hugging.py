@@ -68,7 +68,11 @@ def test_registry_and_participants():
 
 def test_expert_succeeds():
     env = make_env()
-    results = [run_episode(env, ExpertController(), seed).result for seed in range(10)]
+    results, touched = [], []
+    for seed in range(10):
+        results.append(run_episode(env, ExpertController(), seed).result)
+        touched.append(env.task.touch_t is not None)  # touch, not a distance, ended the walk
+    assert all(touched)
     wins = sum(r.success for r in results)
     assert wins >= 9, [r.reason for r in results]
     ok = [r for r in results if r.success]
@@ -86,16 +90,25 @@ def test_trivial_controllers_fail(name):
 
 
 def test_skin_feels_the_embrace():
-    """Both sleeves and the chest read well above baseline while the person is held."""
+    """The chest skin lights when the walk-up ends, before the arms close (the cue a policy
+    needs to stop walking); both sleeves and the chest read well above baseline in the hug."""
     env = make_env()
     env.reset(3)
     task = env.task
+    device, channels = env.skin.patch_channels("chest")
+    chest_lit_t = None
     while task.embrace_t is None or env.time < task.embrace_t + 1.5:
         env.step(task.expert(env))
         assert env.time < 20
+        frame = env.skin_frames[-1]
+        if task.phase == "approach":  # arms still open: only the chest may feel the person
+            assert frame["left_arm"].max() < 25 and frame["right_arm"].max() < 25
+            if chest_lit_t is None and frame[device][channels].max() > 25:
+                chest_lit_t = env.time
+    assert task.touch_t is not None and chest_lit_t is not None  # felt before closing
+    assert abs(chest_lit_t - task.touch_t) < 0.1  # the skin lights with the true touch
     frame = env.skin_frames[-1]
     assert frame["left_arm"].max() > 30 and frame["right_arm"].max() > 30
-    device, channels = env.skin.patch_channels("chest")
     assert frame[device][channels].max() > 25
 
 

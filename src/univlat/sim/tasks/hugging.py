@@ -18,13 +18,19 @@ embrace began the person disengages: the PD target moves away from the robot (0.
 0.3 m/s, 0.5 m beyond where they stood) with the pull capped at 45 N, so arms that stay closed
 are pulled on, not torn through.
 
-Expert (privileged: the person's true pose, the true arm-person clearance and forearm contact
-forces, the script's disengage time): raise both arms into an open ring (upper arms forward and
-out, yawed 1 rad) in the first second while walking up with lateral correction, until the chest
-is 5 mm from the person; close each arm along a fixed path (shoulder adduction plus elbow
-flexion), slowing from 0.6 to 0.12 of the path per second as the arm nears the person, until
-its forearm presses with 4 N, then hold 8 N with a slow integral loop per arm; 0.2 s after the
-person starts to leave, open both arms (0.5 s), step back 0.2 m and lower the arms to nominal.
+Expert (privileged: the person's true pose, the true chest-person distance, arm-person
+clearance and contact forces, the script's disengage time): raise both arms into an open ring
+(upper arms forward and out, yawed 1 rad) in the first second while walking up with lateral
+correction, forward speed 1.2/s times the chest's distance to the person (at most 0.35 m/s, at
+least 0.01 m/s), so it creeps the last centimetre. Touch, not distance, ends the walk: once the
+true contact force between the person and the torso link (the chest garment) exceeds 2.5 N, it
+walks on for a person-like reaction delay of 0.2 s, then stops (the chest stays lightly in
+contact, about 1-3 N, with a transient of up to ~25 N at first touch on the stiffest clothing),
+so the chest skin lights before the arms move, the cue a policy needs to stop walking. Then it
+closes each arm along a fixed path (shoulder adduction plus elbow flexion), slowing from 0.6 to
+0.12 of the path per second as the arm nears the person, until its forearm presses with 4 N,
+then holds 8 N with a slow integral loop per arm; 0.2 s after the person starts to leave, it
+opens both arms (0.5 s), steps back 0.2 m and lowers the arms to nominal.
 
 Success, in the paper's order; each criterion counts only once the one before it is possible
 (no embrace: not gentle, not smooth; no disengagement: no release; no release: no stand):
@@ -88,8 +94,10 @@ STAND_JOINT_TOL = 0.3
 
 # expert
 GRIP_N = 8.0
-REACTION_S = 0.2
-CHEST_GAP = 0.005
+REACTION_S = 0.2  # s, a person-like delay between feeling something and acting on it
+CHEST_TOUCH_N = 2.5  # N on the torso link: the chest has touched the person
+APPROACH_GAIN, APPROACH_MAX = 1.2, 0.35  # forward speed = gain * chest gap, m/s, capped
+APPROACH_CREEP = 0.01  # m/s, the slowest approach speed: walk on at this until touch
 _CHEST_X = GARMENT_CENTRE[0] + GARMENT_HALF[0] + FOAM  # torso frame
 # left-arm offsets (pitch, roll, yaw, elbow, wrist roll, pitch, yaw); right arm mirrored
 _OPEN = np.array([-1.2, 0.7, 1.0, 0.3, 0.0, 0.0, 0.0])
@@ -167,13 +175,15 @@ class HumanRobotHugging(Task):
         self.disengage_t: float | None = None
         self._qerr, self._qinv, self._rv = np.zeros(4), np.zeros(4), np.zeros(3)
         self._f6 = np.zeros(6)
-        self.log: dict[str, list] = {k: [] for k in ("t", "fl", "fr", "total", "arms_touch",
+        self.log: dict[str, list] = {k: [] for k in ("t", "fl", "fr", "chest", "total",
+                                                     "arms_touch",
                                                      "arm_speed", "base", "q_upper")}
         # expert state
         self.phase = "approach"
         self.grip = {"left": 0.0, "right": 0.0}
         self.phase_t = 0.0
         self.vx = 0.0
+        self.touch_t: float | None = None  # when the expert felt its chest touch the person
 
     # ------------------------------------------------------------------ script
     def target(self, t: float) -> tuple[np.ndarray, float]:
@@ -210,10 +220,11 @@ class HumanRobotHugging(Task):
         d.xfrc_applied[self.person, 3:] = PERSON_ROT_KP * self._rv - PERSON_ROT_KD * (rot @ w)
 
     # ------------------------------------------------------------------ privileged state
-    def _forces(self, env: G1SkinEnv) -> tuple[float, float, float, bool]:
-        """Left forearm, right forearm, total robot-person force; any arm link touching."""
+    def _forces(self, env: G1SkinEnv) -> tuple[float, float, float, float, bool]:
+        """Left forearm, right forearm, chest (torso link), total robot-person force; any arm
+        link touching."""
         m, d = env.model, env.data
-        fl = fr = total = 0.0
+        fl = fr = fc = total = 0.0
         arms = False
         for i in range(d.ncon):
             c = d.contact[i]
@@ -233,9 +244,11 @@ class HumanRobotHugging(Task):
                 fl += f
             elif other == self.forearm["right"]:
                 fr += f
+            elif other == env.handles.torso:
+                fc += f
             if other in self.arm_bodies:
                 arms = True
-        return fl, fr, total, arms
+        return fl, fr, fc, total, arms
 
     def person_in_robot_frame(self, env: G1SkinEnv) -> np.ndarray:
         """(x, y) of the person's torso axis in the pelvis heading frame."""
@@ -283,10 +296,15 @@ class HumanRobotHugging(Task):
         raise_arms = 1.0
         if self.phase == "approach":
             raise_arms = min(1.0, t / 1.0)
-            err = gap - CHEST_GAP
-            vx_goal = float(np.clip(1.2 * err, 0.04, 0.35)) if err > 0.003 else 0.0
-            if err < 0.006 and abs(self.vx) < 0.03 and raise_arms >= 1.0:
-                self.phase, self.phase_t = "close", t
+            # slow down as the chest nears the person, but only touch says "stop"
+            vx_goal = float(np.clip(APPROACH_GAIN * gap, APPROACH_CREEP, APPROACH_MAX))
+            fc = self.log["chest"][-1] if self.log["t"] else 0.0
+            if self.touch_t is None and fc > CHEST_TOUCH_N:
+                self.touch_t = t
+            if self.touch_t is not None and t >= self.touch_t + REACTION_S:
+                vx_goal = 0.0
+                if abs(self.vx) < 1e-6 and raise_arms >= 1.0:
+                    self.phase, self.phase_t = "close", t
         elif self.phase in ("close", "hold"):
             vy = 0.0
             for side, f in (("left", fl), ("right", fr)):
@@ -320,7 +338,7 @@ class HumanRobotHugging(Task):
     def after_control_step(self, env: G1SkinEnv) -> None:
         """Log true contact forces and robot state; start the script's clock at the embrace."""
         d = env.data
-        fl, fr, total, arms = self._forces(env)
+        fl, fr, fc, total, arms = self._forces(env)
         t = env.time
         if self.embrace_t is None and fl > CONTACT_N and fr > CONTACT_N:
             self.embrace_t = t
@@ -331,6 +349,7 @@ class HumanRobotHugging(Task):
         lg["t"].append(t)
         lg["fl"].append(fl)
         lg["fr"].append(fr)
+        lg["chest"].append(fc)
         lg["total"].append(total)
         lg["arms_touch"].append(arms)
         qd = d.qvel[env.handles.qvel[_ARMS]]
