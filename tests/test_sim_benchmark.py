@@ -2,7 +2,16 @@
 
 from __future__ import annotations
 
-from univlat.sim.benchmark import ALL_TASKS, BenchmarkSettings, format_success_table
+import json
+
+import pytest
+
+from univlat.sim.benchmark import (
+    ALL_TASKS,
+    BenchmarkSettings,
+    check_recording,
+    format_success_table,
+)
 
 
 def _row(task, variant, successes, episodes, stage=None):
@@ -27,3 +36,15 @@ def test_full_settings_cover_every_task_and_keep_overrides():
     full = BenchmarkSettings.full(steps=5)
     assert full.tasks == ALL_TASKS and "tactile_pred" in full.variants
     assert full.steps == 5 and full.demos > BenchmarkSettings().demos
+
+
+def test_resume_refuses_a_dataset_recorded_with_other_settings(tmp_path):
+    data = tmp_path / "backtap"
+    (data / "meta").mkdir(parents=True)
+    with pytest.raises(ValueError, match="not recorded by"):
+        check_recording(data, "backtap", 12)
+    (data / "meta" / "sim_recording.json").write_text(json.dumps({"task": "backtap",
+                                                                  "kept": 16}))
+    check_recording(data, "backtap", 16)  # the same settings: reused
+    with pytest.raises(ValueError, match=r"holds 16 demonstrations.*asks for 12"):
+        check_recording(data, "backtap", 12)

@@ -72,7 +72,9 @@ def run_benchmark(s: BenchmarkSettings) -> list[dict]:
     for task in s.tasks:
         data = s.out_dir / "data" / task
         t0 = time.time()
-        if not (data / "meta" / "info.json").exists():
+        if (data / "meta" / "info.json").exists():
+            check_recording(data, task, s.demos)
+        else:
             record_dataset(data, RecordSettings(task=task, episodes=s.demos, seed=0,
                                                 workers=s.workers, progress=s.progress))
         _timed(s, f"{task}/record", t0)
@@ -114,6 +116,19 @@ def run_benchmark(s: BenchmarkSettings) -> list[dict]:
                                                        indent=2))
     (s.out_dir / "results.md").write_text(format_success_table(rows) + "\n")
     return rows
+
+
+def check_recording(data: Path, task: str, demos: int) -> None:
+    """A dataset left by an earlier run is reused only if it holds what this run asks for."""
+    meta = data / "meta" / "sim_recording.json"
+    if not meta.exists():
+        raise ValueError(f"{data}: exists but was not recorded by `univlat sim record` "
+                         f"(no {meta.name}); use another --out")
+    rec = json.loads(meta.read_text())
+    if rec.get("task") != task or rec.get("kept") != demos:
+        raise ValueError(f"{data}: holds {rec.get('kept')} demonstrations of "
+                         f"{rec.get('task')!r}, this run asks for {demos} of {task!r}; use "
+                         f"another --out or the same --demos")
 
 
 def format_success_table(rows: list[dict]) -> str:
