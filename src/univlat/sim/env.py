@@ -9,8 +9,6 @@ the real robot drives this.
 
 from __future__ import annotations
 
-import logging
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -24,7 +22,6 @@ from univlat.sim.skin import ADCModel, SkinSensor, add_skin
 from univlat.sim.tasks.base import Task
 from univlat.tactile.layout import SkinLayout, jq_garment
 
-log = logging.getLogger(__name__)
 CONTROL_HZ = 50
 SKIN_HZ = 100
 VIEW_NAMES = ("ego_view_left", "ego_view_right")
@@ -141,36 +138,36 @@ class G1SkinEnv:
 
     def render_views(self, size: tuple[int, int] | None = None) -> np.ndarray:
         """(2, H, W, 3) uint8 stereo head-camera views."""
-        h, w = size or self.settings.camera_size
-        if self._renderer is None or (self._renderer.height, self._renderer.width) != (h, w):
-            os.environ.setdefault("MUJOCO_GL", "egl")
-            if self._renderer is not None:
-                self._renderer.close()
-            self._renderer = mujoco.Renderer(self.model, h, w)
+        renderer = self._renderer_of(size or self.settings.camera_size)
         views = []
         for name in VIEW_NAMES:
-            self._renderer.update_scene(self.data, camera=name)
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-            views.append(self._renderer.render())
+            renderer.update_scene(self.data, camera=name)
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            views.append(renderer.render())
         return np.stack(views)
 
     def render_overview(self, size: tuple[int, int] = (240, 320)) -> np.ndarray:
         """(H, W, 3) third-person view for videos and image strips."""
-        if self._renderer is None or (self._renderer.height, self._renderer.width) != size:
-            os.environ.setdefault("MUJOCO_GL", "egl")
-            if self._renderer is not None:
-                self._renderer.close()
-            self._renderer = mujoco.Renderer(self.model, *size)
+        renderer = self._renderer_of(size)
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
         cam.trackbodyid = self.handles.torso
         cam.distance, cam.azimuth, cam.elevation = 2.8, 100.0, -18.0  # from the side
-        self._renderer.update_scene(self.data, camera=cam)
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        img = self._renderer.render()
+        renderer.update_scene(self.data, camera=cam)
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        img = renderer.render()
         self._views = None  # the renderer may have been resized
         return img
+
+    def _renderer_of(self, size: tuple[int, int]) -> mujoco.Renderer:
+        """One offscreen renderer, re-made only when the requested size changes."""
+        h, w = size
+        if self._renderer is None or (self._renderer.height, self._renderer.width) != (h, w):
+            if self._renderer is not None:
+                self._renderer.close()
+            self._renderer = mujoco.Renderer(self.model, h, w)
+        return self._renderer
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -198,13 +195,10 @@ class G1SkinEnv:
 
     def contact_force(self, body_a: int, body_b: int | None = None) -> float:
         """Total normal force between body_a and body_b (any body when None), N."""
-        m, d = self.model, self.data
         f6 = np.zeros(6)
         total = 0.0
-        for i in range(d.ncon):
-            c = d.contact[i]
-            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            if body_a in (b1, b2) and (body_b is None or body_b in (b1, b2)):
-                mujoco.mj_contactForce(m, d, i, f6)
+        for i, _, other in self.contacts_with(body_a):
+            if body_b is None or other == body_b:
+                mujoco.mj_contactForce(self.model, self.data, i, f6)
                 total += abs(f6[0])
         return total

@@ -82,8 +82,7 @@ def _features(first: dict[str, np.ndarray]) -> dict[str, dict]:
 
 
 def _worker_init() -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # one simulator per core
 
 
 def _episodes(s: RecordSettings, seeds: list[int]) -> Iterator[dict[str, Any]]:

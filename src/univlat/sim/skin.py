@@ -257,10 +257,8 @@ class SkinSensor:
         self._body_of_geom = np.asarray(m.geom_bodyid, np.int64).tolist()
         # taxel order -> (device, raw channel); crosstalk in region-cell space
         self.num_taxels = len(region_of)
-        self._device_of = []
         self._channel_of = np.zeros(self.num_taxels, np.int64)
         self._crosstalk = np.eye(self.num_taxels, dtype=np.float32)
-        by_region: dict[int, np.ndarray] = {}
         for ri, region in enumerate(self.layout.regions):
             idx = np.flatnonzero(region_of == ri)
             cells = cell_of[idx]
@@ -269,7 +267,6 @@ class SkinSensor:
             self._channel_of[idx] = np.asarray(region.channels)[cells]
             adj = _neighbour_matrix(region)[np.ix_(cells, cells)]
             self._crosstalk[np.ix_(idx, idx)] += self.adc.crosstalk * adj
-            by_region[ri] = idx
         self._device_idx = {d.name: np.flatnonzero(
             [self.layout.regions[r].device == d.name for r in region_of])
             for d in self.layout.devices}
