@@ -2,47 +2,22 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
 import pytest
-import torch
-from conftest import tiny_config
+from conftest import write_tiny_checkpoint
 
-from univlat.data.image_transforms import ViewTransform
-from univlat.data.normalize import Normalizer, compute_stats
 from univlat.model.inference import ChunkPredictor
-from univlat.model.policy import UniVLaTPolicy
 from univlat.sim.decoder import encode_command
 from univlat.sim.env import G1SkinEnv, SimSettings
 from univlat.sim.policy_control import PolicyController
 from univlat.sim.tasks import make_task
-from univlat.tactile.layout import jq_garment
-from univlat.tactile.preprocess import TactilePreprocessor
-from univlat.train.checkpoint import save_model_files, write_atomically
-
-
-def _checkpoint(path, variant: str, with_skin_path: bool = True):
-    torch.manual_seed(0)
-    cfg = tiny_config(variant)
-    model = UniVLaTPolicy(cfg).eval()
-    rng = np.random.default_rng(0)
-    stats = {"state": compute_stats(rng.normal(size=(50, cfg.state_dim))),
-             "action": compute_stats(rng.uniform(-0.3, 0.3, size=(50, cfg.action_dim))),
-             "tactile": compute_stats(rng.uniform(0, 1, size=(50, cfg.tactile.feature_dim)))}
-    norm = Normalizer(stats)
-    if with_skin_path:
-        norm.extras["tactile_preprocessor"] = TactilePreprocessor(jq_garment()).to_dict()
-    norm.extras["image_transform"] = dataclasses.asdict(ViewTransform(size=32, resize=32,
-                                                                      train=False))
-    write_atomically(path, lambda d: save_model_files(d, model, norm, inference_only=True))
-    return path
 
 
 @pytest.mark.parametrize("variant", ["univlat", "no_tactile"])
 def test_policy_controller_calibrates_then_plays_chunks(tmp_path, variant):
-    ckpt = _checkpoint(tmp_path / "ck", variant)
+    ckpt = write_tiny_checkpoint(tmp_path / "ck", variant)
     ctrl = PolicyController(ChunkPredictor.from_checkpoint(ckpt), execute=8)
     env = G1SkinEnv(make_task("backtap"), SimSettings(camera_size=(32, 32)))
     obs = env.reset(0)
@@ -64,11 +39,11 @@ def test_policy_controller_calibrates_then_plays_chunks(tmp_path, variant):
 
 
 def test_policy_controller_errors(tmp_path):
-    ckpt = _checkpoint(tmp_path / "ck", "univlat", with_skin_path=False)
+    ckpt = write_tiny_checkpoint(tmp_path / "ck", "univlat", with_skin_path=False)
     predictor = ChunkPredictor.from_checkpoint(ckpt)
     with pytest.raises(ValueError, match="tactile_preprocessor"):
         PolicyController(predictor)
-    ckpt2 = _checkpoint(tmp_path / "ck2", "univlat")
+    ckpt2 = write_tiny_checkpoint(tmp_path / "ck2", "univlat")
     with pytest.raises(ValueError, match="execute"):
         PolicyController(ChunkPredictor.from_checkpoint(ckpt2), execute=0)
 
@@ -76,7 +51,7 @@ def test_policy_controller_errors(tmp_path):
 def test_evaluate_writes_summary_log_and_strip(tmp_path):
     from univlat.sim.evaluate import EvalSettings, evaluate
 
-    ckpt = _checkpoint(tmp_path / "ck", "univlat")
+    ckpt = write_tiny_checkpoint(tmp_path / "ck", "univlat")
     out = tmp_path / "eval"
     summary = evaluate(str(ckpt), out, EvalSettings(task="backtap", episodes=2, workers=2,
                                                     camera_size=(32, 32), progress=False))

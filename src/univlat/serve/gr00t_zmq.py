@@ -1,0 +1,240 @@
+"""Isaac-GR00T's ZeroMQ request/reply policy protocol, as a second transport.
+
+Request: msgpack {"endpoint": str, "data": map, "api_token": str (optional)}; arrays travel as
+{"__ndarray_class__": True, "as_npy": .npy bytes} and are loaded with allow_pickle=False (no
+pickles, ever). Endpoints: `ping`, `get_action` (data: {"observation", "options"}; reply
+[action, info]), `reset`, `get_modality_config`. An error is the reply {"error": message}, and
+the server goes on with the next request.
+
+The observation is GR00T's nested form ({"video": {view: (1, 1, H, W, 3)}, "state": {group:
+(1, 1, D)}, "language": {key: [[str]]}}, plus "tactile": {device: (1, T, C)},
+"tactile_timestamps", "tactile_baseline" and "timestamp"), or the flat univlat schema. State
+groups are concatenated in the UNITREE_G1_SONIC order. The action is {"motion_token":
+(1, H, 64)}.
+"""
+
+from __future__ import annotations
+
+import hmac
+import io
+import json
+import logging
+import threading
+from typing import Any
+
+import msgpack
+import numpy as np
+import zmq
+
+from univlat.serve import schema as S
+from univlat.serve.service import PolicyService
+
+log = logging.getLogger(__name__)
+DEFAULT_PORT = 5550  # where SONIC's VLA client looks for the GR00T server
+STATE_GROUPS = (("left_leg", 6), ("right_leg", 6), ("waist", 3), ("left_arm", 7),
+                ("right_arm", 7), ("left_hand", 7), ("right_hand", 7), ("projected_gravity", 3))
+LANGUAGE_KEY = "annotation.human.task_description"
+MAX_REQUEST_BYTES = 32 * 2**20
+
+
+def _encode(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind in "OVc":
+            raise ValueError(f"cannot send dtype {obj.dtype}")
+        buf = io.BytesIO()
+        np.save(buf, obj, allow_pickle=False)
+        return {"__ndarray_class__": True, "as_npy": buf.getvalue()}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot serialise {type(obj).__name__}")
+
+
+def _decode(obj: dict) -> Any:
+    if obj.get("__ndarray_class__") is True:
+        return np.load(io.BytesIO(obj["as_npy"]), allow_pickle=False)
+    if obj.get("__ModalityConfig_class__") is True:
+        return json.loads(obj["as_json"])
+    return obj
+
+
+def pack(obj: Any) -> bytes:
+    return msgpack.packb(obj, default=_encode, use_bin_type=True)
+
+
+def unpack(data: bytes) -> Any:
+    try:
+        return msgpack.unpackb(data, object_hook=_decode, raw=False)
+    except Exception as err:  # np.load raises ValueError for pickled (object) arrays
+        raise S.SchemaError(f"malformed request ({type(err).__name__}: {err})") from err
+
+
+def _first(value: Any, key: str) -> np.ndarray:
+    """Strip GR00T's leading batch and time axes: (1, 1, ...) -> (...)."""
+    arr = np.asarray(value)
+    if arr.ndim < 2 or arr.shape[0] != 1:
+        raise S.SchemaError(f"{key}: expected a batch of one (1, T, ...), got {arr.shape}")
+    return arr[0]
+
+
+def flatten_observation(obs: Any) -> dict[str, Any]:
+    """GR00T's nested observation -> the flat univlat schema (flat input passes through)."""
+    if not isinstance(obs, dict):
+        raise S.SchemaError(f"observation: expected a map, got {type(obs).__name__}")
+    if "state" not in obs or not isinstance(obs["state"], dict):
+        return obs
+    flat: dict[str, Any] = {}
+    parts = []
+    for group, dim in STATE_GROUPS:
+        if group not in obs["state"]:
+            raise S.SchemaError(f"state.{group}: missing; expected groups "
+                                f"{[g for g, _ in STATE_GROUPS]}")
+        x = _first(obs["state"][group], f"state.{group}")[-1]
+        if x.shape != (dim,):
+            raise S.SchemaError(f"state.{group}: expected {dim} values, got {x.shape}")
+        parts.append(x)
+    flat[S.STATE] = np.concatenate(parts).astype(np.float32)
+    for view, frames in obs.get("video", {}).items():
+        flat[S.IMAGE + view] = _first(frames, f"video.{view}")[-1]
+    language = obs.get("language", {}).get(LANGUAGE_KEY)
+    try:
+        flat[S.PROMPT] = language[0][0] if isinstance(language, list) else language
+    except (IndexError, TypeError) as err:
+        raise S.SchemaError(f"language.{LANGUAGE_KEY}: expected [[str]], got {language!r}") \
+            from err
+    for dev, frames in obs.get("tactile", {}).items():
+        flat[S.TACTILE + dev] = _first(frames, f"tactile.{dev}")
+    for dev, times in obs.get("tactile_timestamps", {}).items():
+        flat[S.TACTILE_TIMES + dev] = np.asarray(times).reshape(-1)
+    for dev, base in obs.get("tactile_baseline", {}).items():
+        flat[S.TACTILE_BASELINE + dev] = np.asarray(base).reshape(-1)
+    if "timestamp" in obs:
+        flat[S.TIMESTAMP] = float(np.asarray(obs["timestamp"]).reshape(-1)[0])
+    return flat
+
+
+class Gr00tZmqServer:
+    def __init__(self, service: PolicyService, host: str = "127.0.0.1",
+                 port: int = DEFAULT_PORT, api_token: str | None = None,
+                 context: zmq.Context | None = None) -> None:
+        self.service, self.api_token = service, api_token
+        self.ctx = context or zmq.Context.instance()
+        self.socket = self.ctx.socket(zmq.REP)
+        self.socket.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST_BYTES)
+        if port == 0:
+            self.port = self.socket.bind_to_random_port(f"tcp://{host}")
+        else:
+            self.socket.bind(f"tcp://{host}:{port}")
+            self.port = port
+        self.errors = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def modality_config(self) -> dict[str, Any]:
+        spec = self.service.spec
+        cfg = {"video": {"delta_indices": [0], "modality_keys": list(spec.views)},
+               "state": {"delta_indices": [0], "modality_keys": [g for g, _ in STATE_GROUPS]},
+               "action": {"delta_indices": list(range(self.service.horizon)),
+                          "modality_keys": ["motion_token"]},
+               "language": {"delta_indices": [0], "modality_keys": [LANGUAGE_KEY]}}
+        if spec.history:
+            cfg["tactile"] = {"delta_indices": list(range(-spec.history + 1, 1)),
+                              "modality_keys": list(spec.devices)}
+        return {k: {"__ModalityConfig_class__": True, "as_json": json.dumps(v)}
+                for k, v in cfg.items()}
+
+    def handle(self, raw: bytes) -> Any:
+        request = unpack(raw)
+        if not isinstance(request, dict) or not isinstance(request.get("endpoint"), str):
+            raise S.SchemaError("request: expected a map with an 'endpoint' string")
+        if self.api_token is not None and not hmac.compare_digest(
+                str(request.get("api_token", "")), self.api_token):
+            raise PermissionError("invalid or missing api_token")
+        endpoint, data = request["endpoint"], request.get("data") or {}
+        if endpoint == "ping":
+            return {"status": "ok", "message": "univlat policy server"}
+        if endpoint == "reset":
+            self.service.reset()
+            return {}
+        if endpoint == "get_modality_config":
+            return self.modality_config()
+        if endpoint == "get_action":
+            if not isinstance(data, dict) or "observation" not in data:
+                raise S.SchemaError("get_action: data must carry an 'observation'")
+            result = self.service.infer(flatten_observation(data["observation"]))
+            return [{"motion_token": result["actions"][None]},
+                    {"policy_timing": result["policy_timing"]}]
+        raise S.SchemaError(f"unknown endpoint {endpoint!r}; expected ping, get_action, reset, "
+                            "get_modality_config")
+
+    def serve_forever(self) -> None:
+        log.info("serving GR00T ZeroMQ endpoints on port %d", self.port)
+        while not self._stop.is_set():
+            if not self.socket.poll(100):
+                continue
+            raw = self.socket.recv()
+            try:
+                reply = pack(self.handle(raw))
+            except Exception as err:  # every failure becomes an error reply; the loop goes on
+                self.errors += 1
+                if not isinstance(err, S.SchemaError | PermissionError):
+                    log.exception("get_action failed")
+                reply = pack({"error": f"{type(err).__name__}: {err}"})
+            self.socket.send(reply)
+        self.socket.close(linger=0)
+
+    def start(self) -> Gr00tZmqServer:
+        self._thread = threading.Thread(target=self.serve_forever, name="univlat-zmq-server",
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+
+class Gr00tZmqClient:
+    """A REQ client for the endpoints above (GR00T's own PolicyClient works as well)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
+                 api_token: str | None = None, timeout_ms: int = 15000,
+                 context: zmq.Context | None = None) -> None:
+        self.ctx = context or zmq.Context.instance()
+        self.endpoint, self.api_token, self.timeout_ms = f"tcp://{host}:{port}", api_token, \
+            timeout_ms
+        self._connect()
+
+    def _connect(self) -> None:
+        self.socket = self.ctx.socket(zmq.REQ)
+        self.socket.setsockopt(zmq.RCVTIMEO, self.timeout_ms)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.connect(self.endpoint)
+
+    def call(self, endpoint: str, data: dict | None = None) -> Any:
+        request: dict[str, Any] = {"endpoint": endpoint}
+        if data is not None:
+            request["data"] = data
+        if self.api_token:
+            request["api_token"] = self.api_token
+        self.socket.send(pack(request))
+        try:
+            reply = unpack(self.socket.recv())
+        except zmq.Again:
+            self.socket.close()
+            self._connect()  # a REQ socket is stuck after a lost reply
+            raise TimeoutError(f"{self.endpoint}: no reply within {self.timeout_ms} ms") from None
+        if isinstance(reply, dict) and "error" in reply:
+            raise RuntimeError(f"policy server error: {reply['error']}")
+        return reply
+
+    def ping(self) -> bool:
+        return self.call("ping").get("status") == "ok"
+
+    def infer(self, observation: dict[str, Any]) -> dict[str, Any]:
+        """The websocket client's interface: flat observation in, {"actions": (H, A)} out."""
+        action, info = self.call("get_action", {"observation": observation, "options": None})
+        return {"actions": np.asarray(action["motion_token"])[0], **info}
+
+    def close(self) -> None:
+        self.socket.close(linger=0)

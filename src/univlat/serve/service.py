@@ -1,0 +1,77 @@
+"""One served checkpoint: validate a request, predict a chunk, report timing.
+
+Transport-agnostic (the websocket and the ZeroMQ servers both call it). Inference is
+serialised by a lock, so any number of connections share one model safely.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from univlat.model.inference import ChunkPredictor
+from univlat.serve.schema import DEFAULT_VIEWS, ObservationSpec, parse_observation
+
+log = logging.getLogger(__name__)
+PROTOCOL = "univlat-policy/1"
+
+
+class PolicyService:
+    def __init__(self, predictor: ChunkPredictor, views: tuple[str, ...] = DEFAULT_VIEWS,
+                 seed: int = 0, name: str = "") -> None:
+        self.predictor = predictor
+        self.name = name
+        cfg = predictor.policy.cfg
+        self.skin = predictor.tactile_preprocessor if predictor.policy.tactile else None
+        if predictor.policy.tactile is not None and self.skin is None:
+            raise ValueError("checkpoint has a tactile pathway but no saved skin preprocessing "
+                             "(normalization.json extras 'tactile_preprocessor')")
+        devices = ({d.name: d.channels for d in self.skin.layout.devices} if self.skin else {})
+        self.spec = ObservationSpec(state_dim=cfg.state_dim, views=tuple(views),
+                                    history=cfg.tactile.history if self.skin else 0,
+                                    devices=devices)
+        self.horizon, self.action_dim = cfg.head.action_horizon, cfg.action_dim
+        self.seed = seed
+        self._lock = threading.Lock()
+        self._generator = torch.Generator().manual_seed(seed)
+        self.requests = 0
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs: Any
+                        ) -> PolicyService:
+        return cls(ChunkPredictor.from_checkpoint(path, device=device),
+                   name=str(path), **kwargs)
+
+    def metadata(self) -> dict[str, Any]:
+        cfg = self.predictor.policy.cfg
+        return {"protocol": PROTOCOL, "checkpoint": self.name, "variant": cfg.variant,
+                "action_horizon": self.horizon, "action_dim": self.action_dim,
+                "control_hz": 50, "action_key": "actions", "action_space": "motion_token",
+                "observation": self.spec.describe(),
+                "tactile_devices": self.spec.devices, "tactile_history": self.spec.history}
+
+    def reset(self) -> None:
+        """Start of an episode: restart the sampling noise stream."""
+        with self._lock:
+            self._generator = torch.Generator().manual_seed(self.seed)
+
+    def infer(self, request: Any) -> dict[str, Any]:
+        """Request map -> {"actions": (H, A) float32, "policy_timing": {...}}.
+
+        Raises SchemaError for a request that does not match the policy."""
+        t0 = time.perf_counter()
+        obs = parse_observation(request, self.spec, self.skin)
+        t1 = time.perf_counter()
+        with self._lock:
+            actions = self.predictor.predict([obs], generator=self._generator)[0]
+            self.requests += 1
+        t2 = time.perf_counter()
+        return {"actions": np.ascontiguousarray(actions, dtype=np.float32),
+                "policy_timing": {"preprocess_ms": (t1 - t0) * 1e3,
+                                  "infer_ms": (t2 - t1) * 1e3}}
