@@ -37,7 +37,7 @@ def test_trigger_rules_fake_clock():
     s.request_sent()
     s.request_failed(now=2.0)
     assert s.failed == 1 and not s.pending
-    assert s.should_request(2.41) and not s.should_request(2.3)
+    assert s.should_request(2.4) and not s.should_request(2.39)
 
 
 @pytest.mark.parametrize(("delay", "expected"), [(0.0, 0), (0.009, 0), (0.011, 1), (0.1, 5),

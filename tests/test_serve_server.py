@@ -159,12 +159,12 @@ def test_websocket_survives_vanishing_and_slow_clients(service):
     with WebsocketPolicyServer(service, port=0) as server:
         uri = f"ws://127.0.0.1:{server.port}"
         # a client that sends a request and disconnects before the reply
-        ws = connect(uri, max_size=None)
-        ws.recv()
-        ws.send(packb(observation()))
-        ws.close()
+        with connect(uri, max_size=None) as ws:
+            ws.recv()
+            ws.send(packb(observation()))
         # a slow client: connected, a request sent, never reads its replies
-        slow = connect(uri, max_size=None)
+        slow_client = connect(uri, max_size=None)
+        slow = slow_client.__enter__()
         for _ in range(3):
             slow.send(packb(observation()))
         # a client that drops the TCP connection mid-frame

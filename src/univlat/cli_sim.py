@@ -103,6 +103,10 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...])
     t = ssub.add_parser("tasks", help="list the tasks")
     t.set_defaults(func=cmd_tasks)
 
+    from univlat.cli_serve import add_sim_robot_command
+
+    add_sim_robot_command(ssub)
+
     b = sub.add_parser("bench", help="the quick benchmark: record Back-Tap demonstrations, train "
                        "no_tactile / tactile_no_pred / univlat, evaluate in closed loop",
                        formatter_class=fmt)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from contextlib import ExitStack
 from typing import Any
 
 from websockets.exceptions import InvalidStatus
@@ -24,9 +25,10 @@ class WebsocketPolicyClient:
         deadline = time.monotonic() + connect_timeout_s
         while True:  # the server may still be loading its checkpoint
             try:
-                self._ws: ClientConnection = connect(self.uri, compression=None, max_size=None,
-                                                     additional_headers=headers,
-                                                     open_timeout=10)
+                self._stack = ExitStack()
+                self._ws: ClientConnection = self._stack.enter_context(connect(
+                    self.uri, compression=None, max_size=None, additional_headers=headers,
+                    open_timeout=10))
                 break
             except InvalidStatus:
                 raise
@@ -51,7 +53,7 @@ class WebsocketPolicyClient:
             raise ServerError(reply)
 
     def close(self) -> None:
-        self._ws.close()
+        self._stack.close()
 
     def __enter__(self) -> WebsocketPolicyClient:
         return self

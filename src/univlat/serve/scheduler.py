@@ -75,7 +75,7 @@ class ChunkScheduler:
             return False
         if not self.chunks or self.last_consumed is None:
             return True
-        return now - self.last_consumed >= self.settings.request_period_s
+        return now - self.last_consumed >= self.settings.request_period_s - 1e-9
 
     def request_sent(self) -> None:
         self.pending = True

@@ -526,8 +526,9 @@ class SonicPublisher(_Endpoint):
         self.socket.send(pack_command_message(start=True, planner=planner))
 
     def stop(self) -> None:
-        """Stop the robot's control loop."""
+        """Stop the robot's control loop (kept for 0.5 s past close, so it is delivered)."""
         self.socket.send(pack_command_message(stop=True))
+        self.socket.setsockopt(zmq.LINGER, 500)
 
 
 class SonicReceiver(_Endpoint):

@@ -6,9 +6,11 @@ to the client's PUB on 5556), the robot state goes out as `g1_debug` msgpack at 
 5557), the skin as per-device frames at 100 Hz (PUB on 5558) and the stereo head camera as JPEG
 at 10 Hz (PUB on 5555).
 
-Like SONIC it steps on its own 50 Hz clock with the newest token received: zeros (standing)
-before the first, the last one held when none arrives (a warning after 200 ms), standing after
-a `stop` command until the next `start`.
+The episode waits, standing still with its sensors streaming (so the client can calibrate the
+skin), until a SONIC `start` command arrives; only then does the task's clock run (a person who
+taps the robot's back before anyone listens would fail the trial). Like SONIC it then steps on
+its own 50 Hz clock with the newest token received: zeros (standing) before the first, the
+last one held when none arrives (a warning after 200 ms), standing after a `stop` command.
 """
 
 from __future__ import annotations
@@ -74,6 +76,7 @@ class SimRobotBridge:
         self.token = np.zeros(TOKEN_DIM, np.float32)
         self.tokens_received = 0
         self.protocol_errors = 0
+        self.started = False
         self.stopped = False
         self.executed: list[np.ndarray] = []  # the token applied at each control step
         self._last_token_time: float | None = None
@@ -87,7 +90,7 @@ class SimRobotBridge:
                     if cmd.get("stop"):
                         self.stopped = True
                     elif cmd.get("start"):
-                        self.stopped = False
+                        self.started, self.stopped = True, False
                 elif msg.topic == POSE_TOPIC:
                     token, _, _ = pose_from_message(msg)
                     self.token = token
@@ -135,10 +138,20 @@ class SimRobotBridge:
     def run(self, stop: threading.Event | None = None, max_steps: int | None = None
             ) -> dict[str, Any]:
         """One episode in real time; returns the task's result as a dict."""
+        try:
+            return self._run(stop, max_steps)
+        finally:
+            self.env.close()  # the renderer's GL context belongs to this thread
+
+    def _run(self, stop: threading.Event | None, max_steps: int | None) -> dict[str, Any]:
         env = self.env
         obs = env.reset(self.seed)
-        skin_sent = self._publish_initial(obs)
         period = 1.0 / CONTROL_HZ
+        if not self._standby(obs, stop, period):
+            return {"task": env.task.name, "seed": self.seed, "success": False,
+                    "reason": "never started", "steps": 0, "tokens_received": 0,
+                    "protocol_errors": self.protocol_errors}
+        skin_sent = len(env.skin_frames)
         start = time.monotonic()
         steps = min(env.max_steps, max_steps or env.max_steps)
         for k in range(steps):
@@ -160,15 +173,32 @@ class SimRobotBridge:
                 "steps": env.step_index, "tokens_received": self.tokens_received,
                 "protocol_errors": self.protocol_errors}
 
-    def _publish_initial(self, obs: dict[str, Any]) -> int:
-        self.state_pub.publish(self._state(self.token))
-        views = {v: obs[f"observation.images.{v}"] for v in VIEW_NAMES if self.env.settings.camera}
-        if views:
-            self.cam_pub.send(pack_camera_frame(views, self.env.time))
-        return 0
+    def _standby(self, obs: dict[str, Any], stop: threading.Event | None, period: float
+                 ) -> bool:
+        """Stream the standing robot (fresh skin noise, the reset pose) until `start`."""
+        env, k = self.env, 0
+        views = {v: obs[f"observation.images.{v}"] for v in VIEW_NAMES} \
+            if env.settings.camera else {}
+        t0 = time.monotonic()
+        while not self.started:
+            if stop is not None and stop.is_set():
+                return False
+            self.state_pub.publish(self._state(self.token))
+            for _ in range(env.physics_per_control // env.physics_per_skin):
+                frames = env.skin.read(env.data) if env.skin is not None else {}
+                for dev, counts in frames.items():
+                    self.skin_pub.send(pack_skin_frame(dev, counts, env.time))
+            if views and k % env.settings.camera_every == 0:
+                self.cam_pub.send(pack_camera_frame(views, env.time))
+            k += 1
+            time.sleep(max(0.0, t0 + k * period - time.monotonic()))
+            self._take_messages(time.monotonic())
+        self.token = np.zeros(TOKEN_DIM, np.float32)  # tokens sent before start don't count
+        self.tokens_received = 0
+        log.info("start received after %.1f s of standby: the episode runs", k * period)
+        return True
 
     def close(self) -> None:
-        self.env.close()
         self.receiver.close()
         self.state_pub.close()
         self.skin_pub.close(linger=0)
