@@ -58,27 +58,6 @@ def policy() -> UniVLaTPolicy:
 
 def write_tiny_checkpoint(path, variant: str = "univlat", with_skin_path: bool = True):
     """A tiny toy-backbone checkpoint with the JQ skin preprocessing, as a server loads it."""
-    import dataclasses
+    from univlat.serve.smoke import write_untrained_checkpoint
 
-    import numpy as np
-
-    from univlat.data.image_transforms import ViewTransform
-    from univlat.data.normalize import Normalizer, compute_stats
-    from univlat.tactile.layout import jq_garment
-    from univlat.tactile.preprocess import TactilePreprocessor
-    from univlat.train.checkpoint import save_model_files, write_atomically
-
-    torch.manual_seed(0)
-    cfg = tiny_config(variant)
-    model = UniVLaTPolicy(cfg).eval()
-    rng = np.random.default_rng(0)
-    stats = {"state": compute_stats(rng.normal(size=(50, cfg.state_dim))),
-             "action": compute_stats(rng.uniform(-0.3, 0.3, size=(50, cfg.action_dim))),
-             "tactile": compute_stats(rng.uniform(0, 1, size=(50, cfg.tactile.feature_dim)))}
-    norm = Normalizer(stats)
-    if with_skin_path:
-        norm.extras["tactile_preprocessor"] = TactilePreprocessor(jq_garment()).to_dict()
-    norm.extras["image_transform"] = dataclasses.asdict(ViewTransform(size=32, resize=32,
-                                                                      train=False))
-    write_atomically(path, lambda d: save_model_files(d, model, norm, inference_only=True))
-    return path
+    return write_untrained_checkpoint(path, variant, with_skin_path=with_skin_path)

@@ -10,6 +10,7 @@ on the policy server, so a slow prediction never delays a tick.
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import threading
@@ -154,6 +155,10 @@ class DeploymentLoop:
         worker = threading.Thread(target=self._infer_worker, name="univlat-inference",
                                   daemon=True)
         worker.start()
+        # everything alive now (modules, buffers) leaves the collector's view, so a full
+        # collection during the loop walks only what the loop itself allocates
+        gc.collect()
+        gc.freeze()
         start = self.clock()
         k = 0
         try:
@@ -177,6 +182,7 @@ class DeploymentLoop:
         finally:
             self._stop.set()
             worker.join(timeout=5)
+            gc.unfreeze()
         return self.stats
 
     def stop(self) -> None:
