@@ -12,6 +12,19 @@ from pathlib import Path
 log = logging.getLogger("univlat")
 
 
+def _require_serve_extra() -> None:
+    """The deployment commands need the `serve` extra; say so instead of a bare ImportError."""
+    import importlib.util
+
+    from univlat.config import ConfigError
+
+    missing = [m for m in ("websockets", "zmq", "msgpack", "PIL")
+               if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ConfigError(f"missing {', '.join(missing)}: the deployment commands need the "
+                          "'serve' extra (pip install -e '.[serve]')")
+
+
 def _checkpoint_dir(path: str) -> Path:
     from univlat.config import ConfigError
     from univlat.train.checkpoint import latest_checkpoint
@@ -26,6 +39,7 @@ def _checkpoint_dir(path: str) -> Path:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    _require_serve_extra()
     from univlat.serve.service import PolicyService
     from univlat.serve.websocket_server import WebsocketPolicyServer
 
@@ -71,6 +85,7 @@ def _bridge_thread(args: argparse.Namespace):
 
 
 def cmd_deploy(args: argparse.Namespace) -> int:
+    _require_serve_extra()
     from univlat.config import ConfigError
     from univlat.serve.runner import DeploySettings, run_deployment
     from univlat.serve.scheduler import SchedulerSettings
@@ -113,6 +128,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
 
 def cmd_sim_robot(args: argparse.Namespace) -> int:
+    _require_serve_extra()
     from univlat.sim.env import SimSettings
     from univlat.sim.robot_bridge import BridgePorts, SimRobotBridge
 
