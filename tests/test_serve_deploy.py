@@ -208,3 +208,29 @@ def test_end_to_end_server_loop_and_simulated_robot(tmp_path):
     sent_bytes = {t.tobytes() for t in sent}
     assert len(executed) >= 100 and all(t.tobytes() in sent_bytes for t in executed)
     assert service.requests == stats.requests
+
+
+def test_loop_sends_the_rtc_plan_when_enabled():
+    from univlat.serve.scheduler import SchedulerSettings
+
+    clock, client, sink = FakeClock(), InstantClient(), ListSink()
+    loop = DeploymentLoop(client, lambda t: {"t": t}, sink,
+                          ChunkScheduler(SchedulerSettings(rtc=True)), clock=clock)
+    worker = threading.Thread(target=loop._infer_worker, daemon=True)
+    worker.start()
+    try:
+        for _ in range(30):
+            loop.tick()
+            deadline = time.time() + 5
+            while loop.scheduler.pending and loop._results.empty() and time.time() < deadline:
+                time.sleep(0.001)
+            clock.t += 0.02
+    finally:
+        loop.stop()
+        worker.join(timeout=2)
+    first, second = client.observations[:2]
+    assert "rtc.prev_actions" not in first  # nothing to inpaint onto yet
+    prev = second["rtc.prev_actions"]
+    assert prev.shape == (40, 64) and prev[0, 0] == pytest.approx(0.1)  # chunk 1's plan
+    assert second["rtc.delay_steps"] == 1  # round trips of one tick so far
+    assert 0 < second["rtc.execute_steps"] < 40

@@ -129,5 +129,22 @@ def test_temporal_ensemble_weights_newest_highest():
     s.request_sent()
     s.result_arrived(np.full((40, 64), 3.0, np.float32) / 3, 0.0, 0.0)  # weights 1 and 1/2
     np.testing.assert_allclose(float(s.next_token()[0]), 2 / 3, rtol=1e-6)
-    with pytest.raises(ValueError, match="not both"):
+    with pytest.raises(ValueError, match="choose one of"):
         ChunkScheduler(SchedulerSettings(blend_steps=2, ensemble_decay=0.1))
+
+
+def test_rtc_request_carries_the_plan_from_the_tick_just_played():
+    s = ChunkScheduler(SchedulerSettings(rtc=True))
+    assert s.rtc_request(3) == {}
+    s.request_sent()
+    s.result_arrived(chunk(1.0), 0.0, 0.1)  # start index 5
+    for _ in range(3):
+        s.next_token()  # played 5, 6, 7
+    req = s.rtc_request(latency_ticks=2)
+    prev = req["rtc.prev_actions"]
+    assert prev.shape == (40, 64) and req["rtc.delay_steps"] == 2
+    assert req["rtc.execute_steps"] == 7  # the old chunk's plan runs out 33 steps in
+    assert [round(float(v) * 100) for v in prev[:3, 0]] == [7, 8, 9]
+    assert round(float(prev[-1, 0]) * 100) == 39  # held
+    with pytest.raises(ValueError, match="choose one of"):
+        ChunkScheduler(SchedulerSettings(rtc=True, blend_steps=2))

@@ -109,7 +109,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         duration_s=args.duration, hands=args.hands, token_bound=args.token_bound,
         scheduler=SchedulerSettings(request_period_s=args.request_period,
                                     blend_steps=args.blend_steps,
-                                    ensemble_decay=args.ensemble_decay),
+                                    ensemble_decay=args.ensemble_decay, rtc=args.rtc),
         dry_run=args.dry_run)
     try:
         stats = run_deployment(s, write=print,
@@ -206,6 +206,8 @@ def add_serve_commands(sub: argparse._SubParsersAction) -> None:
                    "swap (0: hard swap, as deployed)")
     d.add_argument("--ensemble-decay", type=float, default=0.0, help="temporal ensembling "
                    "weight decay per chunk age (0: off)")
+    d.add_argument("--rtc", action="store_true", help="real-time chunking: the server inpaints "
+                   "each new chunk onto the plan being played (off: as deployed)")
     d.add_argument("--sim", choices=TASK_NAMES, default=None, help="run the simulated G1 "
                    "behind the robot's streams in this process (one episode of TASK)")
     d.add_argument("--sim-seed", type=int, default=100_000)

@@ -65,10 +65,18 @@ class ChunkPredictor:
                 np.stack([o["image_mask"] for o in observations]).astype(bool))
         return batch
 
-    def predict(self, observations: list[dict], generator: torch.Generator | None = None
-                ) -> np.ndarray:
-        """(B, H, action_dim) motion tokens in the robot's units."""
+    def predict(self, observations: list[dict], generator: torch.Generator | None = None,
+                inpaint: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """(B, H, action_dim) motion tokens in the robot's units.
+
+        `inpaint` = (previous actions (B, H, action_dim) in robot units, weights (B, H)) turns
+        on real-time chunking guidance toward them."""
+        guide = None
+        if inpaint is not None:
+            prev = self._norm("action", np.asarray(inpaint[0], np.float32))
+            guide = (torch.from_numpy(np.asarray(prev, np.float32)),
+                     torch.from_numpy(np.asarray(inpaint[1], np.float32)))
         actions = self.policy.predict_chunk(self.batch_from_observations(observations),
-                                            generator=generator)
+                                            generator=generator, inpaint=guide)
         actions = actions.float().cpu().numpy()
         return self.normalizer.unnormalize("action", actions) if self.normalizer else actions

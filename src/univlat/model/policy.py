@@ -31,6 +31,7 @@ from univlat.model.predictive import (
     collapse_monitors,
     latent_loss,
 )
+from univlat.model.rtc import guided_velocity
 from univlat.model.tactile import TactilePathway
 
 #: prefix of every module used only for training-time prediction (dropped at deployment)
@@ -277,10 +278,14 @@ class UniVLaTPolicy(nn.Module):
     # -- deployment ------------------------------------------------------------------------------
     @torch.no_grad()
     def predict_chunk(self, batch: dict, num_steps: int | None = None,
-                      generator: torch.Generator | None = None) -> torch.Tensor:
+                      generator: torch.Generator | None = None,
+                      inpaint: tuple[torch.Tensor, torch.Tensor] | None = None,
+                      max_guidance: float = 5.0) -> torch.Tensor:
         """Integrate the flow from noise: returns normalised actions (B, H, action_dim).
 
-        Touches only the backbone, tactile pathway and action head, never `tactile_aux`.
+        `inpaint` = (previous actions (B, H, action_dim) normalised, weights (B, H)) turns on
+        real-time chunking guidance (`model.rtc`). Touches only the backbone, tactile pathway
+        and action head, never `tactile_aux`.
         """
         self._check_batch(batch, training=False)
         device = self.action_head.position_embedding.weight.device
@@ -290,13 +295,29 @@ class UniVLaTPolicy(nn.Module):
         steps = num_steps or self.cfg.head.num_inference_steps
         x = torch.randn(B, H, Dmax, device=device, generator=generator)
         kv_cache: dict = {}  # VL keys/values of every cross-attention block, for this chunk
+        Da = self.cfg.action_dim
+        if inpaint is not None:
+            target = torch.zeros(B, H, Dmax, device=device)
+            target[..., :Da] = inpaint[0].to(device)
+            weights = inpaint[1].to(device)
+            mask = torch.zeros(Dmax, device=device)
+            mask[:Da] = 1.0  # padded action dimensions are not guided
         for i in range(steps):
             t = torch.full((B,), i / steps, device=device)
-            v, _ = self.action_head.run_trunk(x, t, pre["prefix"], pre["vl"], pre["vlo"].mask,
-                                              pre["vlo"].image_mask, pre["emb"],
-                                              kv_cache=kv_cache)
+
+            def velocity(x_: torch.Tensor, t=t) -> torch.Tensor:
+                v_, _ = self.action_head.run_trunk(x_, t, pre["prefix"], pre["vl"],
+                                                   pre["vlo"].mask, pre["vlo"].image_mask,
+                                                   pre["emb"], kv_cache=kv_cache)
+                return v_
+
+            if inpaint is None:
+                v = velocity(x)
+            else:
+                v = guided_velocity(velocity, x, i / steps, target,
+                                    weights[..., None] * mask, max_guidance)
             x = x + v / steps
-        return x[..., : self.cfg.action_dim]
+        return x[..., :Da]
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]

@@ -142,12 +142,19 @@ class DeploymentLoop:
             except Exception as err:
                 log.warning("cannot build an observation: %s", err)
             else:
+                if sch.settings.rtc:
+                    obs.update(sch.rtc_request(self._latency_ticks()))
                 sch.request_sent()
                 self.stats.requests += 1
                 self._requests.put((obs, t_obs))
         self.stats.accepted, self.stats.rejected = sch.accepted, sch.rejected
         self.stats.failed = sch.failed
         self.stats.ticks += 1
+
+    def _latency_ticks(self) -> int:
+        """Inference delay in ticks, from the recent round trips (3 before any)."""
+        recent = self.stats.inference_ms[-5:]
+        return int(np.ceil(np.median(recent) / (self.period * 1e3))) if recent else 3
 
     def run(self, duration_s: float | None = None,
             until: Callable[[], bool] | None = None) -> LoopStats:

@@ -13,7 +13,9 @@ Rules (times in seconds on one monotonic clock, which tests replace by a fake):
 Off by default, as in the paper: `blend_steps` > 0 cross-fades linearly from the old chunk's
 continuation into the new one; `ensemble_decay` > 0 plays an exponentially weighted average of
 every stored chunk's token for the current time step (temporal ensembling, weight
-exp(-decay * age) with age in chunks, newest weighted highest).
+exp(-decay * age) with age in chunks, newest weighted highest); `rtc` sends what the current
+chunk will play from the observation tick on with each request, so the server inpaints the
+new chunk onto it (real-time chunking, `model.rtc`).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ class SchedulerSettings:
     blend_steps: int = 0
     ensemble_decay: float = 0.0
     ensemble_chunks: int = 4
+    rtc: bool = False
 
 
 @dataclass
@@ -52,8 +55,8 @@ class ChunkScheduler:
 
     def __post_init__(self) -> None:
         s = self.settings
-        if s.blend_steps and s.ensemble_decay:
-            raise ValueError("scheduler: choose blend_steps or ensemble_decay, not both")
+        if sum(map(bool, (s.blend_steps, s.ensemble_decay, s.rtc))) > 1:
+            raise ValueError("scheduler: choose one of blend_steps, ensemble_decay and rtc")
         if s.horizon < 1 or s.rate_hz <= 0 or s.request_period_s < 0:
             raise ValueError(f"scheduler: bad settings {s}")
         self.pending = False
@@ -117,10 +120,32 @@ class ChunkScheduler:
         return chunk.tokens[index]
 
     def current_index(self) -> int | None:
+        """Index in the newest chunk of the token played on the last tick."""
         if not self.chunks:
             return None
         c = self.chunks[-1]
-        return min(c.start + self.tick - c.start_tick, len(c.tokens) - 1)
+        return min(c.start + self.tick - 1 - c.start_tick, len(c.tokens) - 1)
+
+    def planned_tokens(self) -> np.ndarray | None:
+        """(H, D) what the current chunk plays from the tick just played on (its last token
+        held): the previous actions real-time chunking inpaints onto."""
+        if not self.chunks:
+            return None
+        c = self.chunks[-1]
+        return np.stack([self._token_at(c, self.tick - 1 + k)
+                         for k in range(self.settings.horizon)])
+
+    def rtc_request(self, latency_ticks: int) -> dict[str, object]:
+        """The request keys of real-time chunking (empty before the first chunk): the plan,
+        the steps inference will consume (d), and the steps of the current chunk already played
+        (s: its plan runs out H - s steps into the new chunk)."""
+        prev = self.planned_tokens()
+        if prev is None:
+            return {}
+        H = self.settings.horizon
+        delay = int(np.clip(latency_ticks, 0, H))
+        played = int(np.clip(self.current_index() or 0, 0, H - delay))
+        return {"rtc.prev_actions": prev, "rtc.delay_steps": delay, "rtc.execute_steps": played}
 
     def next_token(self) -> np.ndarray | None:
         """The token for this tick (None before the first chunk); then advance one tick."""

@@ -10,7 +10,12 @@ Request (one msgpack map; arrays via `serve.wire`), keys as in a G1 recording:
     "observation.tactile_baseline.<device>"   (C,) counts at rest (optional: the checkpoint's
                                               saved calibration is used when absent)
     "observation.timestamp"                   seconds when the observation was taken (optional;
-                                              enables the staleness check of the skin samples)
+                                              enables the staleness check of the skin samples;
+                                              the skin timestamps must be on the same clock)
+    "rtc.prev_actions"                        (H, A) optional: real-time chunking; what the robot
+                                              will play from the observation tick on
+    "rtc.delay_steps", "rtc.execute_steps"    ints: steps inference will consume (d, kept as
+                                              they are), steps of that chunk already played (s)
 
 The server applies the checkpoint's own skin preprocessing (baseline, deadband, gather, sleeve
 pooling, region scale) to the raw frames, so the robot never reimplements it.
@@ -33,6 +38,9 @@ TACTILE = "observation.tactile."
 TACTILE_TIMES = "observation.tactile_timestamps."
 TACTILE_BASELINE = "observation.tactile_baseline."
 TIMESTAMP = "observation.timestamp"
+RTC_PREV = "rtc.prev_actions"
+RTC_DELAY = "rtc.delay_steps"
+RTC_EXECUTE = "rtc.execute_steps"
 GRID_DT = 1.0 / 50
 
 
@@ -116,6 +124,25 @@ def parse_observation(obs: Any, spec: ObservationSpec,
     if spec.history:
         out["tactile"] = _tactile(obs, spec, skin)
     return out
+
+
+def parse_rtc(obs: dict, horizon: int, action_dim: int) -> tuple[np.ndarray, int, int] | None:
+    """(previous actions (H, A), delay steps, execute steps) when the request asks for RTC."""
+    prev = _array(obs, RTC_PREV, required=False)
+    if prev is None:
+        return None
+    _shape(RTC_PREV, prev, (horizon, action_dim))
+    prev = _finite(RTC_PREV, prev)
+    steps = []
+    for key, default in ((RTC_DELAY, 0), (RTC_EXECUTE, 0)):
+        value = obs.get(key, default)
+        if not isinstance(value, int | np.integer) or not 0 <= int(value) <= horizon:
+            raise SchemaError(f"{key}: expected an integer in 0..{horizon}, got {value!r}")
+        steps.append(int(value))
+    if steps[0] + steps[1] > horizon:
+        raise SchemaError(f"{RTC_DELAY} + {RTC_EXECUTE}: expected at most {horizon}, got "
+                          f"{steps[0]} + {steps[1]}")
+    return prev, steps[0], steps[1]
 
 
 def _tactile(obs: dict, spec: ObservationSpec, skin: TactilePreprocessor) -> np.ndarray:

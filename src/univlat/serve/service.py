@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 from univlat.model.inference import ChunkPredictor
-from univlat.serve.schema import DEFAULT_VIEWS, ObservationSpec, parse_observation
+from univlat.model.rtc import prefix_weights
+from univlat.serve.schema import DEFAULT_VIEWS, ObservationSpec, parse_observation, parse_rtc
 
 log = logging.getLogger(__name__)
 PROTOCOL = "univlat-policy/1"
@@ -54,7 +55,8 @@ class PolicyService:
                 "action_horizon": self.horizon, "action_dim": self.action_dim,
                 "control_hz": 50, "action_key": "actions", "action_space": "motion_token",
                 "observation": self.spec.describe(),
-                "tactile_devices": self.spec.devices, "tactile_history": self.spec.history}
+                "tactile_devices": self.spec.devices, "tactile_history": self.spec.history,
+                "supports_rtc": True}
 
     def reset(self) -> None:
         """Start of an episode: restart the sampling noise stream."""
@@ -67,9 +69,15 @@ class PolicyService:
         Raises SchemaError for a request that does not match the policy."""
         t0 = time.perf_counter()
         obs = parse_observation(request, self.spec, self.skin)
+        rtc = parse_rtc(request, self.horizon, self.action_dim)
+        inpaint = None
+        if rtc is not None:
+            prev, delay, execute = rtc
+            inpaint = (prev[None], prefix_weights(self.horizon, delay, execute).numpy()[None])
         t1 = time.perf_counter()
         with self._lock:
-            actions = self.predictor.predict([obs], generator=self._generator)[0]
+            actions = self.predictor.predict([obs], generator=self._generator,
+                                             inpaint=inpaint)[0]
             self.requests += 1
         t2 = time.perf_counter()
         return {"actions": np.ascontiguousarray(actions, dtype=np.float32),
