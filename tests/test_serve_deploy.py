@@ -234,3 +234,26 @@ def test_loop_sends_the_rtc_plan_when_enabled():
     assert prev.shape == (40, 64) and prev[0, 0] == pytest.approx(0.1)  # chunk 1's plan
     assert second["rtc.delay_steps"] == 1  # round trips of one tick so far
     assert 0 < second["rtc.execute_steps"] < 40
+
+
+def test_dry_run_sink_says_what_it_would_send():
+    from univlat.serve.runner import DryRunSink
+
+    lines: list[str] = []
+    sink = DryRunSink(lines.append)
+    token = np.linspace(-0.5, 0.5, 64, dtype=np.float32)
+    frame = sink.send_token(token, 7)
+    sink.command(start=True, stop=False, planner=False)
+    assert frame[:4] == b"pose" and len(frame) == 4 + 1280 + 64 * 4 + 8
+    assert "frame_index=7" in lines[0] and "max|z|=0.500" in lines[0]
+    assert lines[1].startswith('command v1 {"start": true')
+
+
+def test_deploy_cli_without_a_server_fails_with_a_clear_error(capsys):
+    from univlat.cli import main
+
+    port = _free_port()
+    rc = main(["deploy", "--server", f"127.0.0.1:{port}", "--prompt", "x", "--dry-run",
+               "--connect-timeout", "0.5"])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"no policy server at ws://127.0.0.1:{port}" in err

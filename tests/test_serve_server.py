@@ -203,6 +203,8 @@ def test_gr00t_zmq_endpoints_and_errors(service):
     try:
         client = Gr00tZmqClient(port=server.port, api_token="tok")
         assert client.ping()
+        assert client.metadata["tactile_devices"] == {"torso": 256, "left_arm": 256,
+                                                      "right_arm": 256}
         config = client.call("get_modality_config")
         assert config["action"]["delta_indices"] == list(range(40))
         assert config["tactile"]["modality_keys"] == ["torso", "left_arm", "right_arm"]

@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger(noisy).setLevel(logging.WARNING)
     try:
         return args.func(args)
-    except (ConfigError, KeyError, ValueError, FileNotFoundError) as err:
+    except (ConfigError, KeyError, ValueError, OSError, TimeoutError) as err:
         print(f"univlat {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -110,7 +110,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         scheduler=SchedulerSettings(request_period_s=args.request_period,
                                     blend_steps=args.blend_steps,
                                     ensemble_decay=args.ensemble_decay, rtc=args.rtc),
-        dry_run=args.dry_run)
+        dry_run=args.dry_run, connect_timeout_s=args.connect_timeout)
     try:
         stats = run_deployment(s, write=print,
                                until=(lambda: not thread.is_alive()) if bridge else None)
@@ -188,6 +188,8 @@ def add_serve_commands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--server", default="127.0.0.1:8000", help="policy server HOST:PORT")
     d.add_argument("--transport", default="websocket", choices=["websocket", "zmq"])
     d.add_argument("--api-key", default=None, help="default: $UNIVLAT_API_KEY")
+    d.add_argument("--connect-timeout", type=float, default=30.0,
+                   help="seconds to wait for the policy server")
     d.add_argument("--robot-host", default="127.0.0.1", help="where the robot's streams are")
     d.add_argument("--action-bind", default="127.0.0.1", help="interface to bind the SONIC "
                    "token publisher on (SONIC connects here; 0.0.0.0: all)")

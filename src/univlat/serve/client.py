@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from contextlib import ExitStack
 from typing import Any
@@ -11,6 +12,8 @@ from websockets.sync.client import ClientConnection, connect
 
 from univlat.serve.websocket_server import RESET
 from univlat.serve.wire import packb, unpackb
+
+log = logging.getLogger(__name__)
 
 
 class ServerError(RuntimeError):
@@ -23,6 +26,7 @@ class WebsocketPolicyClient:
         self.uri = f"ws://{host}:{port}"
         headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         deadline = time.monotonic() + connect_timeout_s
+        waited = False
         while True:  # the server may still be loading its checkpoint
             try:
                 self._stack = ExitStack()
@@ -32,9 +36,13 @@ class WebsocketPolicyClient:
                 break
             except InvalidStatus:
                 raise
-            except OSError:
+            except OSError as err:
                 if time.monotonic() > deadline:
-                    raise
+                    raise ConnectionError(f"no policy server at {self.uri} after "
+                                          f"{connect_timeout_s:.0f} s ({err})") from err
+                if not waited:
+                    log.info("waiting for the policy server at %s", self.uri)
+                    waited = True
                 time.sleep(0.2)
         self.metadata: dict[str, Any] = unpackb(self._ws.recv())
 

@@ -3,7 +3,8 @@
 Request: msgpack {"endpoint": str, "data": map, "api_token": str (optional)}; arrays travel as
 {"__ndarray_class__": True, "as_npy": .npy bytes} and are loaded with allow_pickle=False (no
 pickles, ever). Endpoints: `ping`, `get_action` (data: {"observation", "options"}; reply
-[action, info]), `reset`, `get_modality_config`. An error is the reply {"error": message}, and
+[action, info]), `reset`, `get_modality_config`, and univlat's `get_metadata` (what the websocket
+handshake sends). An error is the reply {"error": message}, and
 the server goes on with the next request.
 
 The observation is GR00T's nested form ({"video": {view: (1, 1, H, W, 3)}, "state": {group:
@@ -157,6 +158,8 @@ class Gr00tZmqServer:
             return {}
         if endpoint == "get_modality_config":
             return self.modality_config()
+        if endpoint == "get_metadata":  # univlat's addition: what the websocket handshake says
+            return self.service.metadata()
         if endpoint == "get_action":
             if not isinstance(data, dict) or "observation" not in data:
                 raise S.SchemaError("get_action: data must carry an 'observation'")
@@ -164,7 +167,7 @@ class Gr00tZmqServer:
             return [{"motion_token": result["actions"][None]},
                     {"policy_timing": result["policy_timing"]}]
         raise S.SchemaError(f"unknown endpoint {endpoint!r}; expected ping, get_action, reset, "
-                            "get_modality_config")
+                            "get_modality_config, get_metadata")
 
     def serve_forever(self) -> None:
         log.info("serving GR00T ZeroMQ endpoints on port %d", self.port)
@@ -204,6 +207,17 @@ class Gr00tZmqClient:
         self.endpoint, self.api_token, self.timeout_ms = f"tcp://{host}:{port}", api_token, \
             timeout_ms
         self._connect()
+        self._metadata: dict[str, Any] | None = None
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """The served policy's metadata (univlat servers only; {} from another GR00T server)."""
+        if self._metadata is None:
+            try:
+                self._metadata = self.call("get_metadata")
+            except RuntimeError:
+                self._metadata = {}
+        return self._metadata
 
     def _connect(self) -> None:
         self.socket = self.ctx.socket(zmq.REQ)

@@ -50,6 +50,7 @@ class DeploySettings:
     token_bound: float = TOKEN_BOUND
     scheduler: SchedulerSettings = field(default_factory=SchedulerSettings)
     ready_timeout_s: float = 15.0
+    connect_timeout_s: float = 30.0
     dry_run: bool = False
 
 
@@ -76,11 +77,13 @@ def make_client(s: DeploySettings) -> Any:
     if s.transport == "websocket":
         from univlat.serve.client import WebsocketPolicyClient
 
-        return WebsocketPolicyClient(s.server_host, s.server_port, api_key=s.api_key)
+        return WebsocketPolicyClient(s.server_host, s.server_port, api_key=s.api_key,
+                                     connect_timeout_s=s.connect_timeout_s)
     if s.transport == "zmq":
         from univlat.serve.gr00t_zmq import Gr00tZmqClient
 
-        return Gr00tZmqClient(s.server_host, s.server_port, api_token=s.api_key)
+        return Gr00tZmqClient(s.server_host, s.server_port, api_token=s.api_key,
+                              timeout_ms=int(s.connect_timeout_s * 1000))
     raise ValueError(f"transport: expected 'websocket' or 'zmq', got {s.transport!r}")
 
 
