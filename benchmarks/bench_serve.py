@@ -83,7 +83,7 @@ def main() -> None:
     ws_port, zmq_port = port_q.get(timeout=120)
     wsc, zc = WebsocketPolicyClient(port=ws_port), Gr00tZmqClient(port=zmq_port)
     times: dict[str, list[float]] = {"direct": [], "websocket": [], "zmq": []}
-    calls = {"direct": lambda o: service.infer(o), "websocket": wsc.infer, "zmq": zc.infer}
+    calls = {"direct": service.infer, "websocket": wsc.infer, "zmq": zc.infer}
     for k in range(args.calls + 3):
         for name, call in calls.items():
             obs = observation(time.monotonic(), hw)

@@ -162,10 +162,7 @@ class DeploymentLoop:
         worker = threading.Thread(target=self._infer_worker, name="univlat-inference",
                                   daemon=True)
         worker.start()
-        # everything alive now (modules, buffers) leaves the collector's view, so a full
-        # collection during the loop walks only what the loop itself allocates
-        gc.collect()
-        gc.freeze()
+        froze = freeze_heap() if gc.get_freeze_count() == 0 else False
         start = self.clock()
         k = 0
         try:
@@ -189,11 +186,22 @@ class DeploymentLoop:
         finally:
             self._stop.set()
             worker.join(timeout=5)
-            gc.unfreeze()
+            if froze:
+                gc.unfreeze()
         return self.stats
 
     def stop(self) -> None:
         self._stop.set()
+
+
+def freeze_heap() -> bool:
+    """Move everything alive now (modules, models, buffers) out of the garbage collector's
+    view, so a full collection during the loop walks only what the loop allocates (one such
+    collection with a model loaded stalled a tick by ~95 ms). Do it before the robot starts:
+    the collection itself holds the GIL for tens of milliseconds."""
+    gc.collect()
+    gc.freeze()
+    return True
 
 
 def _sleep_until(deadline: float, clock: Callable[[], float], spin_s: float = 0.0015) -> None:

@@ -9,6 +9,7 @@ for the first state, camera frames and the skin calibration (the robot must stan
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 from collections.abc import Callable
@@ -17,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from univlat.serve.deploy import DeploymentLoop, LoopStats
+from univlat.serve.deploy import DeploymentLoop, LoopStats, freeze_heap
 from univlat.serve.robot_streams import CAMERA_PORT, SKIN_PORT, RobotStreams
 from univlat.serve.scheduler import ChunkScheduler, SchedulerSettings
 from univlat.serve.sonic import (
@@ -104,6 +105,7 @@ def run_deployment(s: DeploySettings, client: Any | None = None,
     sink: Any = (DryRunSink(write or log.info) if s.dry_run
                  else SonicPublisher(f"tcp://{s.action_bind}:{s.action_port}"))
     try:
+        freeze_heap()  # before the robot starts, not on its first tick
         streams.wait_ready(s.ready_timeout_s)
         log.info("robot streams ready (skin baseline from %s); starting SONIC streaming",
                  "standing calibration" if devices else "no skin")
@@ -122,6 +124,7 @@ def run_deployment(s: DeploySettings, client: Any | None = None,
             else:
                 sink.stop()
     finally:
+        gc.unfreeze()
         streams.close()
         if not s.dry_run:
             sink.close()

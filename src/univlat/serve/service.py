@@ -44,10 +44,26 @@ class PolicyService:
         self.requests = 0
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs: Any
-                        ) -> PolicyService:
-        return cls(ChunkPredictor.from_checkpoint(path, device=device),
-                   name=str(path), **kwargs)
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", warmup: bool = True,
+                        **kwargs: Any) -> PolicyService:
+        service = cls(ChunkPredictor.from_checkpoint(path, device=device), name=str(path),
+                      **kwargs)
+        if warmup:
+            service.warmup()
+        return service
+
+    def warmup(self) -> float:
+        """One prediction on a blank observation, so the robot's first chunk is not the one
+        that pays for lazy initialisation; returns its seconds."""
+        obs: dict[str, Any] = {"instruction": "warm up",
+                               "state": np.zeros(self.spec.state_dim, np.float32),
+                               "images": np.zeros((len(self.spec.views), 64, 64, 3), np.uint8)}
+        if self.skin is not None:
+            obs["tactile"] = np.zeros((self.spec.history, self.skin.feature_dim), np.float32)
+        t0 = time.perf_counter()
+        with self._lock:
+            self.predictor.predict([obs], generator=torch.Generator().manual_seed(0))
+        return time.perf_counter() - t0
 
     def metadata(self) -> dict[str, Any]:
         cfg = self.predictor.policy.cfg
