@@ -239,12 +239,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _with_sim(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    from univlat.cli_eval import add_eval_commands
     from univlat.cli_serve import add_serve_commands
     from univlat.cli_sim import add_sim_commands
 
     sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
     add_sim_commands(sub, VARIANTS)
     add_serve_commands(sub)
+    add_eval_commands(sub, VARIANTS)
     return p
 
 

@@ -8,10 +8,13 @@ copy on the CPU with a single intra-op thread, so two workers use two cores with
 
 from __future__ import annotations
 
+import io
 import json
 import logging
+import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -35,6 +38,12 @@ class EvalSettings:
     camera_size: tuple[int, int] = (64, 64)
     strip_every_s: float = 3.0  # snapshot period of the image strip (first episode)
     progress: bool = True
+    seeds: tuple[int, ...] | None = None  # explicit episode seeds (overrides seed/episodes)
+    traces: bool = False  # write traces/episode_<seed>.npz: raw skin at 100 Hz + task events
+
+    def episode_seeds(self) -> list[int]:
+        return list(self.seeds) if self.seeds is not None else [self.seed + i
+                                                                 for i in range(self.episodes)]
 
 
 _WORKER: dict[str, Any] = {}
@@ -64,7 +73,8 @@ def _init_worker(policy: str, s: EvalSettings) -> None:
     _WORKER["env"] = G1SkinEnv(make_task(s.task), SimSettings(camera_size=s.camera_size))
 
 
-def _run(seed: int, snapshot_every: float) -> dict[str, Any]:
+def _run(seed: int, snapshot_every: float, trace_dir: str | None) -> dict[str, Any]:
+    from univlat.sim.record import task_events
     from univlat.sim.rollout import run_episode
 
     env, ctrl = _WORKER["env"], _WORKER["controller"]
@@ -75,7 +85,29 @@ def _run(seed: int, snapshot_every: float) -> dict[str, Any]:
            "params": rec.params}
     if getattr(ctrl, "inference_seconds", None):
         row["inference_ms_mean"] = 1000 * float(np.mean(ctrl.inference_seconds))
+    if hasattr(ctrl, "chunks"):
+        row["chunks"], row["chunks_rejected"] = ctrl.chunks, ctrl.chunks_rejected
+    events = task_events(env)
+    if events:
+        row["events"] = events
+    if trace_dir is not None:
+        row["trace"] = str(write_trace(Path(trace_dir) / f"episode_{seed}.npz", env, events))
     return {"row": row, "snapshots": rec.snapshots}
+
+
+def write_trace(path: Path, env: Any, events: list[list]) -> Path:
+    """The rollout's raw skin stream (100 Hz) and task events, for contact-dynamics plots and
+    body maps: keys time (T,), tactile.<device> (T, C) uint8, events (JSON [[t, name]...])."""
+    arrays = {"time": np.asarray(env.skin_times, np.float64), "events": json.dumps(events)}
+    for dev in env.skin_frames[0]:
+        arrays[f"tactile.{dev}"] = np.stack([f[dev] for f in env.skin_frames])
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(buf.getvalue())
+    os.replace(tmp, path)
+    return path
 
 
 def save_strip(snapshots: list[np.ndarray], path: Path, period_s: float) -> Path:
@@ -92,38 +124,52 @@ def save_strip(snapshots: list[np.ndarray], path: Path, period_s: float) -> Path
     return path
 
 
-def evaluate(policy: str, out_dir: str | Path, s: EvalSettings) -> dict[str, Any]:
-    """Run `s.episodes` episodes of `s.task`; write episodes.jsonl, summary.json, strip.png."""
+def evaluate(policy: str, out_dir: str | Path, s: EvalSettings,
+             on_episode: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Run the episodes of `s.task`; write episodes.jsonl, summary.json, strip.png.
+
+    `on_episode(row)` is called in this process as each episode finishes (in completion
+    order), so a caller can log results as they come and resume after an interruption."""
     if policy not in BUILTIN and not Path(policy).exists():
         raise FileNotFoundError(f"policy {policy!r}: not a checkpoint directory nor one of "
                                 f"{BUILTIN}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    seeds = [s.seed + i for i in range(s.episodes)]
-    rows, first_snaps = [], []
-    bar = tqdm(total=s.episodes, desc=f"eval {s.task}", unit="ep", disable=not s.progress)
-    with ProcessPoolExecutor(max(1, min(s.workers, s.episodes)), mp_context=get_context("spawn"),
+    seeds = s.episode_seeds()
+    if not seeds:
+        raise ValueError("evaluate: no episodes to run")
+    trace_dir = str(out / "traces") if s.traces else None
+    rows: dict[int, dict] = {}
+    first_snaps: list[np.ndarray] = []
+    bar = tqdm(total=len(seeds), desc=f"eval {s.task}", unit="ep", disable=not s.progress)
+    with ProcessPoolExecutor(max(1, min(s.workers, len(seeds))), mp_context=get_context("spawn"),
                              initializer=_init_worker, initargs=(policy, s)) as pool:
-        futures = [pool.submit(_run, seed, s.strip_every_s if i == 0 else 0.0)
-                   for i, seed in enumerate(seeds)]
-        for i, fut in enumerate(futures):
+        futures = {pool.submit(_run, seed, s.strip_every_s if i == 0 else 0.0, trace_dir): i
+                   for i, seed in enumerate(seeds)}
+        for fut in as_completed(futures):
             res = fut.result()
-            rows.append(res["row"])
-            if i == 0:
+            rows[futures[fut]] = res["row"]
+            if futures[fut] == 0:
                 first_snaps = res["snapshots"]
+            if on_episode is not None:
+                on_episode(res["row"])
             bar.update(1)
-            bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{len(rows)}")
+            bar.set_postfix(success=f"{sum(r['success'] for r in rows.values())}/{len(rows)}")
     bar.close()
+    ordered = [rows[i] for i in sorted(rows)]
     with (out / "episodes.jsonl").open("w") as f:
-        for r in rows:
+        for r in ordered:
             f.write(json.dumps(r) + "\n")
-    summary = {"task": s.task, "policy": policy, "episodes": len(rows),
-               "successes": int(sum(r["success"] for r in rows)),
-               "success_rate": float(np.mean([r["success"] for r in rows])),
-               "stage_score": 100.0 * float(np.mean([r["stage_score"] for r in rows])),
-               "failure_reasons": sorted({r["reason"] for r in rows if not r["success"]})}
+    summary = {"task": s.task, "policy": policy, "episodes": len(ordered),
+               "successes": int(sum(r["success"] for r in ordered)),
+               "success_rate": float(np.mean([r["success"] for r in ordered])),
+               "stage_score": 100.0 * float(np.mean([r["stage_score"] for r in ordered])),
+               "failure_reasons": sorted({r["reason"] for r in ordered if not r["success"]})}
+    if any("chunks" in r for r in ordered):
+        summary["chunks"] = int(sum(r.get("chunks", 0) for r in ordered))
+        summary["chunks_rejected"] = int(sum(r.get("chunks_rejected", 0) for r in ordered))
     if first_snaps:
         summary["strip"] = str(save_strip(first_snaps, out / "strip.png", s.strip_every_s))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    log.info("%s / %s: %d/%d successful", s.task, policy, summary["successes"], len(rows))
+    log.info("%s / %s: %d/%d successful", s.task, policy, summary["successes"], len(ordered))
     return summary

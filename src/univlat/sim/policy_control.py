@@ -4,7 +4,8 @@ Per control step: raw skin counts -> the checkpoint's own preprocessing (baselin
 standing calibration, deadband, pooling, region scale) -> a rolling 4-frame history; every
 `execute` steps a new chunk is predicted from the current observation and its first `execute`
 tokens are played open-loop (synchronous; latency compensation belongs to the deployment
-scheduler).
+scheduler). Every chunk passes the deployment's validity check first; a rejected chunk is
+counted and the current one keeps playing (the first one rejected: the robot stands).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 import torch
 
 from univlat.model.inference import ChunkPredictor
+from univlat.serve.validity import ChunkValidator
 from univlat.sim.decoder import encode_command
 from univlat.sim.env import VIEW_NAMES, G1SkinEnv
 from univlat.tactile.preprocess import estimate_baseline
@@ -36,6 +38,7 @@ class PolicyController:
                              "(normalization.json extras 'tactile_preprocessor')")
         self.history_len = predictor.policy.cfg.tactile.history
         self.instruction: str | None = None
+        self.validator = ChunkValidator(horizon, predictor.policy.cfg.action_dim)
 
     def reset(self, env: G1SkinEnv, seed: int) -> None:
         self.generator = torch.Generator().manual_seed(seed)
@@ -46,6 +49,8 @@ class PolicyController:
         self.cursor = 0
         self.instruction = env.task.instruction
         self.inference_seconds: list[float] = []
+        self.chunks = self.chunks_rejected = 0
+        self.since_request = 0  # steps since the last prediction (0: predict now)
 
     def _features(self, obs: dict[str, Any]) -> np.ndarray | None:
         if self.preprocessor is None:
@@ -69,15 +74,23 @@ class PolicyController:
                 self.history.extend([feat] * self.history_len)  # pad like the training windows
             else:
                 self.history.append(feat)
-        if self.chunk is None or self.cursor >= self.execute:
+        if (self.chunk is None and self.since_request == 0) or self.since_request >= self.execute:
             t0 = time.perf_counter()
             o = {"instruction": self.instruction, "state": obs["observation.state"],
                  "images": np.stack([obs[f"observation.images.{v}"] for v in VIEW_NAMES])}
             if self.uses_tactile:
                 o["tactile"] = np.stack(self.history)
-            self.chunk = self.predictor.predict([o], generator=self.generator)[0]
-            self.cursor = 0
+            chunk = self.predictor.predict([o], generator=self.generator)[0]
             self.inference_seconds.append(time.perf_counter() - t0)
-        token = self.chunk[self.cursor]
+            self.chunks += 1
+            self.since_request = 0
+            if self.validator(chunk).ok:
+                self.chunk, self.cursor = chunk, 0
+            else:
+                self.chunks_rejected += 1
+        self.since_request += 1
+        if self.chunk is None:  # every chunk so far rejected: stand
+            return encode_command()
+        token = self.chunk[min(self.cursor, len(self.chunk) - 1)]  # held past the end
         self.cursor += 1
         return token

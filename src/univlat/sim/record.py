@@ -67,7 +67,14 @@ def episode_arrays(task: str, seed: int, camera_size: tuple[int, int],
            for v in VIEW_NAMES},
     }
     return {"seed": seed, "success": rec.result.success, "reason": rec.result.reason,
-            "params": rec.params, "instruction": env.task.instruction, "arrays": out}
+            "params": rec.params, "instruction": env.task.instruction, "arrays": out,
+            "events": task_events(env)}
+
+
+def task_events(env: G1SkinEnv) -> list[list]:
+    """[[t, name], ...] of the task's logged events (Basket Loading's placements, handover and
+    removal), for aligning skin traces with them; [] for tasks that log none."""
+    return [[float(t), str(name)] for t, name in getattr(env.task, "events", [])]
 
 
 def _features(first: dict[str, np.ndarray]) -> dict[str, dict]:
@@ -130,7 +137,8 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
                     writer = LeRobotWriter(out, CONTROL_HZ, _features(ep["arrays"]),
                                            codec=s.codec)
                 writer.add_episode(ep["arrays"], ep["instruction"])
-                kept.append({"seed": ep["seed"], "params": ep["params"]})
+                kept.append({"seed": ep["seed"], "params": ep["params"],
+                             "events": ep["events"]})
                 bar.update(1)
                 if len(kept) >= s.episodes:
                     break
@@ -148,6 +156,7 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
     finally:
         bar.close()
     summary = {"task": s.task, "kept": len(kept), "rejected": rejected,
-               "episodes": kept, "layout": jq_garment().name}
+               "episodes": kept, "layout": jq_garment().name,
+               "episode_events": [k["events"] for k in kept]}  # in dataset episode order
     (out / "meta" / "sim_recording.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -1,0 +1,109 @@
+"""`univlat experiment` and `univlat report`: the paper's tables and figures from one command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from univlat.eval.experiment import ExperimentSettings, run_experiment
+    from univlat.eval.report import write_report
+
+    kw = {"out_dir": Path(args.out), "workers": args.workers, "progress": not args.quiet,
+          "traces": not args.no_traces}
+    for key in ("demos", "steps", "batch_size", "lr"):
+        if getattr(args, key) is not None:
+            kw[key] = getattr(args, key)
+    matrix = {}
+    if args.tasks:
+        matrix["tasks"] = tuple(args.tasks)
+    if args.seeds:
+        matrix["seeds"] = tuple(args.seeds)
+    if args.episodes is not None:
+        matrix["episodes"] = args.episodes
+    if args.profile == "quick":
+        if args.variants:
+            matrix["variants"] = tuple(args.variants)
+        s = ExperimentSettings.quick(**matrix, **kw)
+    else:
+        if args.variants:
+            raise SystemExit("univlat experiment: --variants applies to --profile quick; the "
+                             "full profile runs the paper's matrix")
+        s = ExperimentSettings.full(**matrix, **kw)
+    results = run_experiment(s)
+    print(f"timings (s): {json.dumps(s.timings)}")
+    datasets = sorted(p for p in (s.out_dir / "data").glob("*") if p.is_dir())
+    report = write_report([results.path], s.out_dir / "report", datasets=datasets)
+    print(f"results: {results.path}\nreport: {report}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from univlat.eval.report import write_report
+
+    out = Path(args.out or Path(args.results[0]).parent / "report")
+    report = write_report(args.results, out, datasets=args.datasets or [],
+                          figures=not args.no_figures)
+    print(report.read_text())
+    print(f"written: {report}")
+    return 0
+
+
+def cmd_contact(args: argparse.Namespace) -> int:
+    from univlat.eval.contact import plot_contact_dynamics, trace_from_dataset, trace_from_rollout
+
+    traces = []
+    for item in args.sources:
+        path, _, episode = item.partition("@")
+        traces.append(trace_from_rollout(path) if path.endswith(".npz")
+                      else trace_from_dataset(path, int(episode or 0), device=args.device))
+    out = plot_contact_dynamics(traces, args.out, align_to=args.align_to)
+    print(f"written: {out}")
+    return 0
+
+
+def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]) -> None:
+    from univlat.cli_sim import TASK_NAMES
+
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    e = sub.add_parser("experiment", help="tasks x variants x seeds: demonstrations, training, "
+                       "closed-loop rollouts (resumable), then the report", formatter_class=fmt)
+    e.add_argument("--profile", default="quick", choices=["quick", "full"],
+                   help="quick: Back-Tap, 3 variants, 10 rollouts (CPU, ~15 min); full: the "
+                   "paper's matrix (5 tasks x 4 variants x 20, ablations x 10, DP baseline)")
+    e.add_argument("--out", default="runs/experiment", help="output directory (resumes)")
+    e.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=None)
+    e.add_argument("--variants", nargs="+", choices=variants, default=None, metavar="VARIANT")
+    e.add_argument("--seeds", nargs="+", type=int, default=None, help="training seeds")
+    e.add_argument("--episodes", type=int, default=None, help="rollouts per cell (quick 10, "
+                   "full 20)")
+    e.add_argument("--demos", type=int, default=None, help="demonstrations per task (quick 12, "
+                   "full 50)")
+    e.add_argument("--steps", type=int, default=None, help="optimiser steps (quick 2400, "
+                   "full 10000)")
+    e.add_argument("--batch-size", type=int, default=None)
+    e.add_argument("--lr", type=float, default=None)
+    e.add_argument("--workers", type=int, default=2, help="parallel rollout processes")
+    e.add_argument("--no-traces", action="store_true", help="do not keep per-rollout skin "
+                   "traces (no contact-dynamics plots or body maps)")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=cmd_experiment)
+
+    r = sub.add_parser("report", help="tables (Markdown) and figures (PNG) from results files",
+                       formatter_class=fmt)
+    r.add_argument("results", nargs="+", help="results.jsonl file(s)")
+    r.add_argument("--out", default=None, help="folder (default: next to the first file)")
+    r.add_argument("--datasets", nargs="*", default=None, help="LeRobot datasets for the "
+                   "demonstration statistics table")
+    r.add_argument("--no-figures", action="store_true")
+    r.set_defaults(func=cmd_report)
+
+    c = sub.add_parser("contact", help="plot the right-arm response y(t) of rollout traces "
+                       "(.npz) or dataset episodes (DIR@EPISODE)", formatter_class=fmt)
+    c.add_argument("sources", nargs="+")
+    c.add_argument("--out", default="contact.png")
+    c.add_argument("--device", default="right_arm")
+    c.add_argument("--align-to", default=None, help="event name at t = 0, e.g. handover")
+    c.set_defaults(func=cmd_contact)

@@ -1,0 +1,130 @@
+"""`univlat report RESULTS...`: the paper's evidence in one folder.
+
+Writes `report.md` (success table with Avg. and Avg. w/o Back-Tap, the ablation table, the
+Composed Cleanup stage score, the validity-check table, the dataset statistics) and figures:
+`success.png`, `cross_backbone.png` (when results span backbones), `contact_<task>.png` (the
+right-arm response y(t) of one rollout per variant, aligned with the task's events, for tasks
+that log events or when traces exist) and `bodymap_<task>_<variant>.png`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from univlat.eval.results import read_results
+from univlat.eval.tables import (
+    ABLATION_VARIANTS,
+    MAIN_VARIANTS,
+    TASK_TITLES,
+    VARIANT_TITLES,
+    ablation_table,
+    group,
+    stage_table,
+    success_table,
+    validity_table,
+)
+
+log = logging.getLogger(__name__)
+
+
+def _write(path: Path, text: str) -> Path:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def _first_traces(records: list[dict[str, Any]]) -> dict[tuple[str, str], Path]:
+    """The lowest-episode rollout with a trace file, per (task, variant)."""
+    out: dict[tuple[str, str], Path] = {}
+    for (task, variant), rows in group(records, "task", "variant").items():
+        with_trace = sorted((r for r in rows if r.get("trace") and Path(r["trace"]).is_file()),
+                            key=lambda r: r["episode"])
+        if with_trace:
+            out[(task, variant)] = Path(with_trace[0]["trace"])
+    return out
+
+
+def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
+    from univlat.eval.contact import plot_contact_dynamics, trace_from_rollout
+
+    traces = _first_traces(records)
+    figures = []
+    for task in dict.fromkeys(t for t, _ in traces):
+        items = [(v, p) for (t, v), p in traces.items() if t == task]
+        curves = []
+        for variant, path in items:
+            trace = trace_from_rollout(path)
+            trace.label = VARIANT_TITLES.get(variant, variant)
+            curves.append(trace)
+        align = "handover" if any(name == "handover" for c in curves for _, name in c.events) \
+            else None
+        figures.append(plot_contact_dynamics(
+            curves, out / f"contact_{task}.png",
+            title=f"{TASK_TITLES.get(task, task)} contact dynamics (right arm)", align_to=align))
+    return figures
+
+
+def body_maps(records: list[dict[str, Any]], out: Path) -> list[Path]:
+    from univlat.eval.bodymap import body_map_from_rollout
+
+    maps = []
+    for (task, variant), path in _first_traces(records).items():
+        produced = body_map_from_rollout(path, out)
+        target = out / f"bodymap_{task}_{variant}.png"
+        os.replace(produced, target)
+        maps.append(target)
+    return maps
+
+
+def write_report(results: Sequence[str | Path], out_dir: str | Path,
+                 datasets: Sequence[str | Path] = (), figures: bool = True) -> Path:
+    records = read_results(results)
+    if not records:
+        raise ValueError(f"{', '.join(map(str, results))}: no rollouts to report")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    variants = {r["variant"] for r in records}
+    backbones = sorted({r.get("backbone", "embedded") for r in records})
+    parts = ["# Uni-VLaT results", "",
+             f"{len(records)} closed-loop rollouts from {', '.join(map(str, results))}. Every "
+             "rate: successes / rollouts and the 95 % Wilson interval in brackets. Avg.: the "
+             "mean of per-task rates; its interval is Wilson's on the pooled rollouts.", ""]
+    for b in backbones:
+        main = [v for v in (*MAIN_VARIANTS, "diffusion_policy") if v in variants]
+        recs = [r for r in records if r.get("backbone", "embedded") == b]
+        if main and any(r["variant"] in main for r in recs):
+            parts += [f"## Success rates ({b} backbone)", "", success_table(
+                recs, [v for v in main if any(r["variant"] == v for r in recs)]), ""]
+    if variants & (set(ABLATION_VARIANTS) - {"univlat"}):
+        parts += ["## Ablations", "", ablation_table(records), ""]
+    stages = stage_table(records)
+    if stages:
+        parts += ["## Composed Cleanup stage score", "",
+                  "S_stage = 100 / N * sum_i (1/3) sum_j c_ij over the three scored stages.",
+                  "", stages, ""]
+    validity = validity_table(records)
+    if validity:
+        parts += ["## Deployment validity check", "",
+                  "Chunks rejected before execution (shape, finiteness, max |token| <= 1.25), "
+                  "as the paper screens its from-scratch Diffusion Policy.", "", validity, ""]
+    if datasets:
+        from univlat.data.report import dataset_table
+
+        parts += ["## Demonstrations", "", dataset_table(list(datasets)), ""]
+    if figures:
+        from univlat.eval.figures import cross_backbone_bars, success_bars
+
+        made = [success_bars(records, out / "success.png")]
+        if len(backbones) > 1:
+            made.append(cross_backbone_bars(records, out / "cross_backbone.png"))
+        made += contact_figures(records, out)
+        made += body_maps(records, out)
+        parts += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in made] + [""]
+    path = _write(out / "report.md", "\n".join(parts))
+    log.info("report: %s (%d rollouts)", path, len(records))
+    return path

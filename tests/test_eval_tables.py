@@ -1,0 +1,96 @@
+"""Metric and interval math against hand computation; tables and the results log."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from univlat.eval.results import ResultsLog, read_results
+from univlat.eval.stats import format_rate, stage_score, wilson_interval
+from univlat.eval.tables import ablation_table, stage_table, success_table, validity_table
+
+
+@pytest.mark.parametrize(("k", "n", "lo", "hi"), [
+    (8, 10, 0.4902, 0.9433),  # p = .8, z = 1.96: centre .7167, half-width .2266
+    (0, 10, 0.0, 0.2775),     # z^2 / (n + z^2)
+    (10, 10, 0.7225, 1.0),
+    (17, 20, 0.6396, 0.9476),
+])
+def test_wilson_interval_by_hand(k, n, lo, hi):
+    low, high = wilson_interval(k, n)
+    assert low == pytest.approx(lo, abs=1e-4) and high == pytest.approx(hi, abs=1e-4)
+
+
+def test_wilson_edge_cases_and_format():
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="0 <= successes <= n"):
+        wilson_interval(11, 10)
+    assert format_rate(8, 10) == "80 % (8/10) [49-94]"
+    assert format_rate(0, 0) == "- (0 rollouts)"
+
+
+def test_stage_score_on_a_hand_made_log():
+    log = [{"sweep": True, "lift": True, "carry": True},
+           {"sweep": True, "lift": False, "carry": False},
+           {"sweep": False, "lift": False, "carry": False}]
+    assert stage_score(log) == pytest.approx(100 / 3 * (1 + 1 / 3 + 0))
+    with pytest.raises(ValueError, match="rollout 1 scores stages"):
+        stage_score([log[0], {"sweep": True}])
+    with pytest.raises(ValueError, match="no rollouts"):
+        stage_score([])
+
+
+def records() -> list[dict]:
+    out = []
+    for task, variant, k, n in (("backtap", "no_tactile", 0, 10), ("backtap", "univlat", 8, 10),
+                                ("sweeping", "no_tactile", 4, 10), ("sweeping", "univlat", 7, 10),
+                                ("sweeping", "delta_targets", 2, 10),
+                                ("backtap", "delta_targets", 5, 10)):
+        out += [{"task": task, "variant": variant, "seed": 42, "episode": 100000 + i,
+                 "success": i < k} for i in range(n)]
+    return out
+
+
+def test_success_table_with_averages():
+    table = success_table(records(), variants=["no_tactile", "univlat"])
+    lines = table.splitlines()
+    assert lines[0] == "| Task | No Tactile | Uni-VLaT |"
+    assert "| Back-Tap Walking | 0 % (0/10) [0-28] | 80 % (8/10) [49-94] |" in lines
+    avg = next(line for line in lines if line.startswith("| **Avg.** |"))
+    assert "75.0 % (N=20)" in avg and "20.0 % (N=20)" in avg  # (80 + 70) / 2, (0 + 40) / 2
+    no_bt = next(line for line in lines if line.startswith("| **Avg. w/o Back-Tap**"))
+    assert "70.0 % (N=10)" in no_bt
+
+
+def test_ablation_stage_and_validity_tables():
+    abl = ablation_table(records())
+    assert "| **Full Uni-VLaT** | 70 % (7/10)" in abl
+    assert "| Delta Prediction Targets | 20 % (2/10) [6-51] | 50 % (5/10) [24-76] | 35.0 %" in abl
+    cleanup = [{"task": "cleanup", "variant": "univlat", "seed": 42, "episode": i,
+                "success": i == 0, "stages": {"sweep": True, "lift": i < 2, "carry": i == 0}}
+               for i in range(4)]
+    st = stage_table(cleanup)
+    assert "| Uni-VLaT | 58.3 |" in st  # (3 + 2 + 1 + 1) / 3 / 4 * 100
+    dp = [{"task": "backtap", "variant": "diffusion_policy", "backbone": "scratch", "seed": 1,
+           "episode": i, "success": False, "chunks": 10, "chunks_rejected": 3}
+          for i in range(2)]
+    assert "| 6/20 (30.0 %) |" in validity_table(dp)
+
+
+def test_results_log_appends_dedups_and_tolerates_a_torn_last_line(tmp_path):
+    log = ResultsLog(tmp_path / "r" / "results.jsonl")
+    for r in records()[:3]:
+        log.append(r)
+    log.append({**records()[0], "success": True})  # a rerun of episode 100000 replaces it
+    assert len(log.read()) == 3 and log.read()[0]["success"] is True
+    assert ("backtap", "no_tactile", "embedded", 42, 100001) in log.done_keys()
+    with log.path.open("a") as f:
+        f.write('{"task": "backtap", "vari')  # power cut mid-write
+    assert len(read_results(log.path)) == 3
+    with pytest.raises(KeyError, match="missing"):
+        log.append({"task": "x"})
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text("not json\n" + json.dumps(records()[0]) + "\n")
+    with pytest.raises(ValueError, match=r"bad\.jsonl:1: not JSON"):
+        read_results(bad)
