@@ -26,6 +26,7 @@ def fake_pipeline(monkeypatch, tmp_path):
         return ["episodes"], "normaliser"
 
     def train(cfg, inputs_, run_dir, progress):
+        inputs_()
         calls["train"].append(str(run_dir))
         return run_dir / "checkpoint"
 

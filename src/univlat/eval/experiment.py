@@ -94,10 +94,11 @@ def record_or_reuse(data: Path, task: str, demos: int, workers: int, progress: b
 
 
 def train_or_reuse(cfg, inputs, run_dir: Path, progress: bool) -> Path:
-    """Train `cfg` on (episodes, normaliser) into run_dir; reuse its final checkpoint."""
+    """Train `cfg` on inputs() = (episodes, normaliser) into run_dir; reuse its final
+    checkpoint (then the inputs are never loaded)."""
     ckpt = run_dir / f"checkpoint-{cfg.optim.steps:07d}"
     if not ckpt.exists():
-        episodes, normalizer = inputs
+        episodes, normalizer = inputs()
         dataset = WindowDataset(episodes, history=cfg.tactile.history,
                                 horizon=cfg.prediction.horizon, chunk=cfg.head.action_horizon,
                                 normalizer=normalizer)
@@ -140,16 +141,20 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
             cfg = make_config(s.preset, cell.variant, **{
                 "backbone.kind": kind, "optim.steps": s.steps, "optim.batch_size": s.batch_size,
                 "optim.lr": s.lr, "optim.seed": cell.seed}, **layout_overrides(layout))
-            if kind not in inputs:
-                t0 = time.time()
-                encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
-                inputs[kind] = lerobot_training_inputs([data], cfg, layout, encoder,
-                                                       cache_dir=s.out_dir / "cache",
-                                                       progress=s.progress)
-                s.timings[f"{task}/{kind}/load+encode"] = round(time.time() - t0, 1)
+
+            def load(kind=kind, cfg=cfg, data=data, task=task, inputs=inputs) -> tuple:
+                if kind not in inputs:
+                    t0 = time.time()
+                    encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
+                    inputs[kind] = lerobot_training_inputs([data], cfg, layout, encoder,
+                                                           cache_dir=s.out_dir / "cache",
+                                                           progress=s.progress)
+                    s.timings[f"{task}/{kind}/load+encode"] = round(time.time() - t0, 1)
+                return inputs[kind]
+
             run_dir = s.out_dir / "runs" / task / cell.variant / f"seed{cell.seed}"
             t0 = time.time()
-            ckpt = train_or_reuse(cfg, inputs[kind], run_dir, s.progress)
+            ckpt = train_or_reuse(cfg, load, run_dir, s.progress)
             s.timings[f"{task}/{cell.variant}/seed{cell.seed}/train"] = round(time.time() - t0, 1)
             seeds = [e for e in _episode_seeds(cell)
                      if (cell.task, cell.variant, kind, cell.seed, e) not in done]
