@@ -74,7 +74,7 @@ def body_maps(records: list[dict[str, Any]], out: Path) -> list[Path]:
 
     maps = []
     for (task, variant), path in _first_traces(records).items():
-        produced = body_map_from_rollout(path, out)
+        produced = body_map_from_rollout(path, out)["png"]
         target = out / f"bodymap_{task}_{variant}.png"
         os.replace(produced, target)
         maps.append(target)

@@ -1,0 +1,54 @@
+"""`univlat report` renders tables and figures from a small results file written here."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from PIL import Image
+
+from univlat.cli import main
+from univlat.eval.contact import write_rollout
+
+
+def _trace(path, seed: int, loaded: bool):
+    rng = np.random.default_rng(seed)
+    t = np.arange(300) / 100
+    frames = {d: rng.integers(8, 12, (300, 256)).astype(np.uint8)
+              for d in ("torso", "left_arm", "right_arm")}
+    if loaded:
+        frames["right_arm"][150:, :64] = 60  # the forearm squeezes the basket after a load
+    write_rollout(path, t, frames, events=[[0.5, "handover"], [1.5, "place:bowl"]])
+    return str(path)
+
+
+def test_report_from_a_results_file(tmp_path, capsys):
+    rows = []
+    for variant, k, backbone in (("no_tactile", 3, "embedded"), ("univlat", 8, "embedded"),
+                                 ("diffusion_policy", 0, "scratch")):
+        for task in ("basket", "cleanup"):
+            for i in range(10):
+                r = {"task": task, "variant": variant, "backbone": backbone, "seed": 42,
+                     "episode": 100000 + i, "success": i < k, "reason": "ok",
+                     "chunks": 8, "chunks_rejected": 4 if variant == "diffusion_policy" else 0}
+                if task == "cleanup":
+                    r["stages"] = {"sweep": i < k + 1, "lift": i < k, "carry": i < k}
+                if task == "basket" and i == 0:
+                    r["trace"] = _trace(tmp_path / f"{variant}.npz", i, variant == "univlat")
+                rows.append(r)
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = tmp_path / "report"
+    assert main(["report", str(results), "--out", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert "| Basket Loading | 30 % (3/10) [11-60] | 80 % (8/10) [49-94] |" in text
+    assert "| **Avg.** | 30.0 % (N=20) [15-52] | 80.0 % (N=20) [58-92] |" in text
+    assert "Avg. w/o Back-Tap" not in text  # no Back-Tap rollouts: it would repeat Avg.
+    assert "## Composed Cleanup stage score" in text and "| Uni-VLaT | 83.3 |" in text
+    assert "| Diffusion Policy (scratch) | scratch | 0 % (0/10) [0-28] | 40/80 (50.0 %) |" \
+        in text
+    for name in ("success.png", "cross_backbone.png", "contact_basket.png",
+                 "bodymap_basket_univlat.png"):
+        img = Image.open(out / name)
+        assert img.size[0] > 200 and img.size[1] > 100, name
+    assert "success.png" in capsys.readouterr().out
