@@ -80,6 +80,7 @@ def success_bars(records: list[dict[str, Any]], path: str | Path) -> Path:
     n = sorted({c[1] for _, cells in series for c in cells if c})
     ax.set_title(f"closed-loop success (rollouts per bar: {', '.join(map(str, n))})")
     ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout()
     out = save_figure(fig, path)
     plt.close(fig)
     return out
@@ -95,11 +96,11 @@ def cross_backbone_bars(records: list[dict[str, Any]], path: str | Path) -> Path
     series = [(f"{b}: {VARIANT_TITLES.get(v, v)}",
                [counts(by[(t, b, v)]) if (t, b, v) in by else None for t in tasks])
               for b, v in pairs]
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(3 + 1.7 * len(tasks), 3.6),
-                                  gridspec_kw={"width_ratios": [max(len(tasks), 1), 1.2]})
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(max(8.0, 4 + 1.7 * len(tasks)), 4.2),
+                                  gridspec_kw={"width_ratios": [max(len(tasks), 1.5), 1.2]})
     _bars(ax, [TASK_TITLES.get(t, t) for t in tasks], series)
-    ax.legend(fontsize=7)
-    ax.set_title("cross-policy success")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=2)
+    ax.set_title("success per task")
     scores = []
     for b, v in pairs:
         rows = [r for r in by.get(("cleanup", b, v), []) if r.get("stages")]
@@ -109,6 +110,7 @@ def cross_backbone_bars(records: list[dict[str, Any]], path: str | Path) -> Path
                    rotation=30)
     ax2.set_ylim(0, 105)
     ax2.set_title("Composed Cleanup S_stage")
+    fig.tight_layout()
     out = save_figure(fig, path)
     plt.close(fig)
     return out
