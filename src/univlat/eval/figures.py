@@ -58,8 +58,8 @@ def _bars(ax, groups: list[str], series: list[tuple[str, list[tuple[int, int] | 
             r = c[0] / c[1]
             low, high = wilson_interval(*c)
             rates.append(100 * r)
-            lo.append(100 * (r - low))
-            hi.append(100 * (high - r))
+            lo.append(max(0.0, 100 * (r - low)))  # float rounding at 0 or n successes
+            hi.append(max(0.0, 100 * (high - r)))
         ax.bar(x + (i - (len(series) - 1) / 2) * width, rates, width, yerr=[lo, hi],
                capsize=3, label=label)
     ax.set_xticks(x, groups, rotation=15)

@@ -50,17 +50,21 @@ def _first_traces(records: list[dict[str, Any]]) -> dict[tuple[str, str], Path]:
 
 
 def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
+    """y(t) of one rollout per variant, for each task whose rollouts log events (Basket
+    Loading's handover, placements and removal: the paper's figure)."""
     from univlat.eval.contact import plot_contact_dynamics, trace_from_rollout
 
     traces = _first_traces(records)
     figures = []
     for task in dict.fromkeys(t for t, _ in traces):
-        items = [(v, p) for (t, v), p in traces.items() if t == task]
         curves = []
-        for variant, path in items:
-            trace = trace_from_rollout(path)
-            trace.label = VARIANT_TITLES.get(variant, variant)
-            curves.append(trace)
+        for (t, variant), path in traces.items():
+            if t == task:
+                trace = trace_from_rollout(path)
+                trace.label = VARIANT_TITLES.get(variant, variant)
+                curves.append(trace)
+        if not any(c.events for c in curves):
+            continue
         align = "handover" if any(name == "handover" for c in curves for _, name in c.events) \
             else None
         figures.append(plot_contact_dynamics(
@@ -70,14 +74,19 @@ def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
 
 
 def body_maps(records: list[dict[str, Any]], out: Path) -> list[Path]:
-    from univlat.eval.bodymap import body_map_from_rollout
+    from univlat.eval.bodymap import body_map_strip
+    from univlat.eval.contact import read_rollout
+    from univlat.tactile.layout import jq_garment
 
     maps = []
+    episodes = {(r["task"], r["variant"], r.get("trace")): r["episode"] for r in records}
     for (task, variant), path in _first_traces(records).items():
-        produced = body_map_from_rollout(path, out)["png"]
-        target = out / f"bodymap_{task}_{variant}.png"
-        os.replace(produced, target)
-        maps.append(target)
+        rec = read_rollout(path)
+        title = (f"{TASK_TITLES.get(task, task)}: {VARIANT_TITLES.get(variant, variant)}, "
+                 f"episode {episodes.get((task, variant, str(path)), '?')}")
+        maps.append(body_map_strip(rec.frames, rec.time, jq_garment(),
+                                   out / f"bodymap_{task}_{variant}.png", every_s=2.0,
+                                   events=rec.events, title=title))
     return maps
 
 
