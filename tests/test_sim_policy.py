@@ -63,3 +63,46 @@ def test_evaluate_writes_summary_log_and_strip(tmp_path):
     assert json.loads((out / "summary.json").read_text())["policy"] == str(ckpt)
     with pytest.raises(FileNotFoundError, match="expert"):
         evaluate(str(tmp_path / "missing"), out, EvalSettings(episodes=1))
+
+
+def test_evaluate_explicit_seeds_callback_traces_and_validity_counts(tmp_path):
+    from univlat.eval.contact import read_rollout
+    from univlat.sim.evaluate import EvalSettings, evaluate
+
+    ckpt = write_tiny_checkpoint(tmp_path / "ck", "univlat")
+    seen: list[dict] = []
+    summary = evaluate(str(ckpt), tmp_path / "eval",
+                       EvalSettings(task="basket", seeds=(100_007, 100_003), workers=2,
+                                    camera_size=(32, 32), progress=False, traces=True),
+                       on_episode=seen.append)
+    assert sorted(r["seed"] for r in seen) == [100_003, 100_007]
+    assert summary["episodes"] == 2 and summary["chunks"] >= 2
+    assert summary["chunks_rejected"] == sum(r["chunks_rejected"] for r in seen)
+    for row in seen:
+        assert row["chunks"] >= 1 and 0 <= row["chunks_rejected"] <= row["chunks"]
+        rec = read_rollout(row["trace"])
+        assert set(rec.frames) == {"torso", "left_arm", "right_arm"}
+        assert rec.frames["right_arm"].shape == (len(rec.time), 256)
+        assert np.all(np.diff(rec.time) > 0) and len(rec.time) >= 2 * row["steps"]
+        assert [list(e) for e in rec.events] == row.get("events", [])
+
+
+def test_policy_controller_rejects_invalid_chunks_and_keeps_playing(tmp_path):
+    ckpt = write_tiny_checkpoint(tmp_path / "ck", "no_tactile")
+    predictor = ChunkPredictor.from_checkpoint(ckpt)
+    chunks = iter([np.full((40, 64), 0.1, np.float32), np.full((40, 64), np.nan, np.float32),
+                   np.full((40, 64), 0.2, np.float32)])
+    predictor.predict = lambda obs, generator=None: next(chunks)[None]
+    ctrl = PolicyController(predictor, execute=4)
+    env = G1SkinEnv(make_task("backtap"), SimSettings(camera_size=(32, 32)))
+    obs = env.reset(0)
+    ctrl.reset(env, 0)
+    tokens = []
+    for _ in range(20):
+        tokens.append(float(ctrl(env, obs)[0]))
+        obs = env.step(np.zeros(64, np.float32))
+    env.close()
+    # 9 standing steps of skin calibration; chunk 1 for 4 steps; the NaN chunk is rejected,
+    # so chunk 1 goes on for 4 more; then chunk 3
+    assert tokens == pytest.approx([0.0] * 9 + [0.1] * 8 + [0.2] * 3)
+    assert ctrl.chunks == 3 and ctrl.chunks_rejected == 1
