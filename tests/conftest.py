@@ -7,15 +7,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; before anything
 import pytest
 import torch
 
-from univlat.config import PolicyConfig, make_config
+from univlat.config import PolicyConfig, backbone_kind_for, make_config
 from univlat.model.policy import UniVLaTPolicy
 
 torch.set_num_threads(2)
 
 
 def tiny_config(variant: str = "univlat", **overrides) -> PolicyConfig:
-    """The tiny preset on the toy backbone, shrunk further so tests run in milliseconds."""
-    base = {"backbone.kind": "toy", "head.dropout": 0.0}
+    """The tiny preset on the toy backbone (a variant with its own encoder keeps it), shrunk
+    further so tests run in milliseconds."""
+    base = {"backbone.kind": backbone_kind_for(variant, "toy"), "head.dropout": 0.0}
     base.update(overrides)
     return make_config("tiny", variant, **base)
 

@@ -7,14 +7,14 @@ import torch
 from conftest import make_batch, tiny_config
 
 from univlat.config import VARIANTS, ConfigError
-from univlat.model.policy import UniVLaTPolicy
+from univlat.model.policy import Policy, UniVLaTPolicy, build_policy
 
 W, VL, VIS = 128, 128, 64  # tiny trunk width, VL width, toy visual latent width
 
 
-def _build(variant: str, **kw) -> UniVLaTPolicy:
+def _build(variant: str, **kw) -> Policy:
     torch.manual_seed(0)
-    return UniVLaTPolicy(tiny_config(variant), **kw)
+    return build_policy(tiny_config(variant), **kw)
 
 
 def _predictor_in(model: UniVLaTPolicy) -> int:
@@ -30,6 +30,7 @@ EXPECTED = {
     "multimodal_input_pred": (True, ("tactile", "proprio", "visual"), 2 * W + VL, True, True),
     "pre_dit_tactile_pred": (True, ("tactile", "proprio", "visual"), W, True, True),
     "delta_targets": (True, ("tactile", "proprio", "visual"), W, True, True),
+    "diffusion_policy": (True, (), None, False, False),  # own encoder and U-Net: no aux
 }
 
 

@@ -27,7 +27,7 @@ def _parse_overrides(items: list[str]) -> dict:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from univlat.config import make_config
+    from univlat.config import backbone_kind_for, make_config
     from univlat.data.normalize import Normalizer
     from univlat.data.synthetic import make_backtap_episodes
     from univlat.data.visual_cache import cache_visual_features
@@ -35,7 +35,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from univlat.model.backbone import build_backbone
     from univlat.train.trainer import RunSettings, train_policy
 
-    overrides = {"backbone.kind": args.backbone, **_parse_overrides(args.set)}
+    overrides = {"backbone.kind": backbone_kind_for(args.variant, args.backbone),
+                 **_parse_overrides(args.set)}
     for key, value in (("optim.steps", args.steps), ("optim.batch_size", args.batch_size),
                        ("optim.lr", args.lr), ("optim.grad_accum", args.grad_accum),
                        ("optim.seed", args.seed)):

@@ -34,7 +34,10 @@ VARIANTS: tuple[str, ...] = (
     "multimodal_input_pred",
     "pre_dit_tactile_pred",
     "delta_targets",
+    "diffusion_policy",  # the from-scratch baseline (Chi et al. 2023): own encoder, U-Net, DDPM
 )
+#: variants that bring their own (trainable) image encoder instead of a frozen pretrained one
+VARIANT_BACKBONES: dict[str, str] = {"diffusion_policy": "scratch"}
 PRESETS: tuple[str, ...] = ("tiny", "gr00t", "pi05")
 MODALITIES: tuple[str, ...] = ("tactile", "proprio", "visual")
 
@@ -65,9 +68,26 @@ class TactileConfig:
 
 
 @dataclass
-class ActionHeadConfig:
-    """Flow-matching DiT head in the structure (and key names) of Isaac-GR00T's."""
+class UnetConfig:
+    """Conditional 1D temporal U-Net + DDPM of Diffusion Policy (Chi et al. 2023), the
+    from-scratch baseline's head (`head.kind = "unet_ddpm"`); the DiT head ignores it."""
 
+    down_dims: tuple[int, ...] = (256, 512, 1024)  # channels per level; len-1 halvings of H
+    kernel_size: int = 5
+    n_groups: int = 8  # GroupNorm groups; every width must be a multiple
+    step_embed_dim: int = 128  # sinusoidal diffusion-step embedding width
+    train_steps: int = 100  # DDPM steps, squared-cosine ("squaredcos_cap_v2") beta schedule
+    inference_steps: int = 10  # DDIM steps at deployment (eta = 0, no clipping)
+    state_cond_dim: int = 64  # state MLP output in the global conditioning
+    tactile_cond_dim: int = 128  # flattened-tactile-history MLP output in the conditioning
+
+
+@dataclass
+class ActionHeadConfig:
+    """Flow-matching DiT head in the structure (and key names) of Isaac-GR00T's, or (`kind`)
+    the baseline's U-Net (`unet`)."""
+
+    kind: str = "dit_flow"  # dit_flow | unet_ddpm (the diffusion_policy baseline)
     input_embedding_dim: int = 1536  # DiT width = heads x head_dim
     hidden_size: int = 1024  # state-encoder hidden and action-decoder input widths
     num_layers: int = 32
@@ -91,6 +111,7 @@ class ActionHeadConfig:
     noise_s: float = 0.999
     num_timestep_buckets: int = 1000
     dropout: float = 0.2
+    unet: UnetConfig = field(default_factory=UnetConfig)
 
     @property
     def width(self) -> int:
@@ -122,9 +143,11 @@ class PredictionConfig:
 
 @dataclass
 class BackboneConfig:
-    """Which frozen vision-language encoder supplies features (see `model/backbone.py`)."""
+    """Which vision(-language) encoder supplies features (see `model/backbone.py`)."""
 
-    kind: str = "embedded"  # embedded (MiniLM + EfficientNet-Lite0) | toy (random, for tests)
+    # embedded (frozen MiniLM + EfficientNet-Lite0) | toy (frozen random, for tests) |
+    # scratch (a trainable CNN per view from random init, no text: the diffusion_policy baseline)
+    kind: str = "embedded"
     image_size: int = 64
     num_views: int = 2
     max_text_tokens: int = 48
@@ -132,6 +155,12 @@ class BackboneConfig:
     toy_text_dim: int = 64
     toy_image_dim: int = 64
     toy_patch: int = 16
+    # scratch encoder (`model/scratch_encoder.py`): stride-2 GroupNorm conv stages, spatial
+    # softmax keypoints, a linear map to the per-view feature; random crop in training
+    scratch_channels: tuple[int, ...] = (32, 64, 128)
+    scratch_keypoints: int = 32
+    scratch_feature_dim: int = 64
+    scratch_crop_fraction: float = 0.9
 
 
 @dataclass
@@ -170,8 +199,15 @@ class PolicyConfig:
         _expect("prediction.context", self.prediction.context,
                 ("post_dit", "pre_dit", "multimodal_input"))
         _expect("prediction.targets", self.prediction.targets, ("absolute", "delta"))
-        _expect("backbone.kind", self.backbone.kind, ("embedded", "toy"))
+        _expect("backbone.kind", self.backbone.kind, ("embedded", "toy", "scratch"))
+        _expect("head.kind", self.head.kind, ("dit_flow", "unet_ddpm"))
         _expect("optim.schedule", self.optim.schedule, ("cosine", "constant"))
+        if self.head.kind == "unet_ddpm" or self.variant == "diffusion_policy":
+            self._validate_diffusion_policy()
+        elif self.backbone.kind == "scratch":
+            raise ConfigError(
+                f"variant {self.variant!r}: backbone.kind='scratch' gives no VL tokens for the "
+                "DiT head; it belongs to the diffusion_policy variant (head.kind='unet_ddpm')")
         t, h = self.tactile, self.head
         if len(t.region_names) != len(t.region_dims):
             raise ConfigError(
@@ -210,6 +246,37 @@ class PolicyConfig:
                 f"prediction.ema_decay must be in (0, 1), got {self.prediction.ema_decay}"
             )
         return self
+
+    def _validate_diffusion_policy(self) -> None:
+        """The from-scratch baseline is one combination: its own encoder, the U-Net, no aux."""
+        if self.variant != "diffusion_policy" or self.head.kind != "unet_ddpm":
+            raise ConfigError(f"head.kind={self.head.kind!r} with variant {self.variant!r}: the "
+                              "U-Net head is the diffusion_policy variant and only that")
+        if self.backbone.kind != "scratch":
+            raise ConfigError(
+                f"variant 'diffusion_policy' trains its image encoder from scratch: backbone.kind "
+                f"must be 'scratch', got {self.backbone.kind!r}")
+        if self.prediction.modalities:
+            raise ConfigError(
+                "variant 'diffusion_policy' has no tactile-anchored predictors: "
+                f"prediction.lambda_* must be 0, got {list(self.prediction.modalities)} > 0")
+        u, b, H = self.head.unet, self.backbone, self.head.action_horizon
+        if not u.down_dims or any(d % u.n_groups for d in u.down_dims):
+            raise ConfigError(f"head.unet.down_dims={list(u.down_dims)}: expected one or more "
+                              f"widths, each a multiple of head.unet.n_groups={u.n_groups}")
+        if H % 2 ** (len(u.down_dims) - 1):
+            raise ConfigError(f"head.action_horizon={H} must be divisible by "
+                              f"{2 ** (len(u.down_dims) - 1)}: the U-Net halves it "
+                              f"{len(u.down_dims) - 1} times (head.unet.down_dims)")
+        if not 1 <= u.inference_steps <= u.train_steps:
+            raise ConfigError(f"head.unet.inference_steps={u.inference_steps} must be in "
+                              f"[1, head.unet.train_steps={u.train_steps}]")
+        if not b.scratch_channels or any(c % 8 for c in b.scratch_channels):
+            raise ConfigError(f"backbone.scratch_channels={list(b.scratch_channels)}: expected "
+                              "one or more widths, each a multiple of 8 (GroupNorm groups)")
+        if not 0.0 < b.scratch_crop_fraction <= 1.0:
+            raise ConfigError(f"backbone.scratch_crop_fraction must be in (0, 1], got "
+                              f"{b.scratch_crop_fraction}")
 
     # -- serialisation -------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -287,8 +354,10 @@ def _preset(name: str) -> PolicyConfig:
                 output_dim=128, backbone_embedding_dim=128, vl_self_attention_layers=0,
                 max_state_dim=64, max_action_dim=64, max_seq_len=64, num_embodiments=1,
                 embodiment_id=0, dropout=0.0,
+                unet=UnetConfig(down_dims=(64, 128, 256), step_embed_dim=64),
             ),
             prediction=PredictionConfig(hidden_dim=128),
+            backbone=BackboneConfig(scratch_channels=(16, 32, 64)),
         )
     raise ConfigError(f"preset: expected one of {list(PRESETS)}, got {name!r}")
 
@@ -296,10 +365,17 @@ def _preset(name: str) -> PolicyConfig:
 def apply_variant(cfg: PolicyConfig, variant: str) -> PolicyConfig:
     """Set the fields that define one of the paper's methods or ablations."""
     _expect("variant", variant, VARIANTS)
-    cfg = dataclasses.replace(cfg, variant=variant, prediction=dataclasses.replace(cfg.prediction))
+    cfg = dataclasses.replace(cfg, variant=variant, prediction=dataclasses.replace(cfg.prediction),
+                              head=dataclasses.replace(cfg.head),
+                              backbone=dataclasses.replace(cfg.backbone))
     p, paper = cfg.prediction, PredictionConfig()
     cfg.use_tactile = variant != "no_tactile"
-    if variant in ("no_tactile", "tactile_no_pred"):
+    cfg.head.kind = "unet_ddpm" if variant == "diffusion_policy" else "dit_flow"
+    if variant in VARIANT_BACKBONES:
+        cfg.backbone.kind = VARIANT_BACKBONES[variant]
+    elif cfg.backbone.kind in VARIANT_BACKBONES.values():
+        cfg.backbone.kind = BackboneConfig.kind  # a pinned encoder does not carry over
+    if variant in ("no_tactile", "tactile_no_pred", "diffusion_policy"):
         p.lambda_tactile = p.lambda_proprio = p.lambda_visual = 0.0
     elif variant == "tactile_pred":
         p.lambda_tactile = p.lambda_tactile or paper.lambda_tactile
@@ -312,6 +388,12 @@ def apply_variant(cfg: PolicyConfig, variant: str) -> PolicyConfig:
                      "pre_dit_tactile_pred": "pre_dit"}.get(variant, "post_dit")
         p.targets = "delta" if variant == "delta_targets" else "absolute"
     return cfg
+
+
+def backbone_kind_for(variant: str, default: str) -> str:
+    """The backbone a run should override with: the variant's own, if it brings one (the
+    from-scratch baseline), else `default` (e.g. a command line's `--backbone`)."""
+    return VARIANT_BACKBONES.get(variant, default)
 
 
 def make_config(preset: str = "gr00t", variant: str = "univlat", **overrides: Any) -> PolicyConfig:

@@ -4,6 +4,10 @@ current view or the four future views of each window.
 With a cache directory, the features of each episode are stored on disk under a key made of
 the encoder, the view transform and the episode's source (dataset, index, file stamp), and
 reused by every later run on the same (backbone, dataset).
+
+A trainable image encoder (`needs_raw_frames`, the from-scratch baseline's) has nothing to
+cache: its episodes keep their uint8 frames instead, passed once through the same deployment
+view transform, so training sees what `ChunkPredictor` will feed it.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from tqdm.auto import tqdm
 from univlat.data.episodes import Episode
 from univlat.data.image_transforms import ViewTransform
 from univlat.model.backbone import VisionLanguageBackbone
+from univlat.model.scratch_encoder import ScratchImageEncoder
 
 log = logging.getLogger(__name__)
 
@@ -47,15 +52,39 @@ def _encode(ep: Episode, backbone: VisionLanguageBackbone, transform: ViewTransf
     return np.concatenate(chunks)
 
 
-def cache_visual_features(episodes: Sequence[Episode], backbone: VisionLanguageBackbone,
+def keep_raw_frames(episodes: Sequence[Episode], transform: ViewTransform | None,
+                    batch_frames: int = 256) -> None:
+    """For a trainable encoder: keep `images` (T, V, H, W, 3) uint8, in the deployment view
+    transform when one is given (uint8 in, uint8 out, a few hundred frames at a time)."""
+    for ep in episodes:
+        if ep.images is None:
+            raise ValueError(f"episode {ep.task!r} ({ep.source or 'no source'}): no frames; a "
+                             "trainable image encoder needs the raw views")
+        if transform is None:
+            continue
+        chunks = []
+        for lo in range(0, len(ep), batch_frames):
+            imgs = torch.from_numpy(ep.images[lo : lo + batch_frames]).permute(0, 1, 4, 2, 3)
+            chunks.append(transform(imgs).permute(0, 1, 3, 4, 2).contiguous().numpy())
+        ep.images = np.concatenate(chunks)
+    log.info("trainable image encoder: %d episodes keep their frames (%.0f MiB uint8)",
+             len(episodes), sum(e.images.nbytes for e in episodes) / 2**20)
+
+
+def cache_visual_features(episodes: Sequence[Episode],
+                          backbone: VisionLanguageBackbone | ScratchImageEncoder,
                           batch_frames: int = 32, keep_images: bool = False,
                           progress: bool = True, transform: ViewTransform | None = None,
                           cache_dir: str | Path | None = None) -> None:
     """Fill `image_features` (T, V, P, D) float16 and `visual_latent` (T, D) in place.
 
     `transform` is the deployment (centre-crop) view transform; `cache_dir` enables the on-disk
-    cache for episodes that know their `source`.
+    cache for episodes that know their `source`. For a backbone that `needs_raw_frames` this
+    is `keep_raw_frames` instead (no features, no cache).
     """
+    if getattr(backbone, "needs_raw_frames", False):
+        keep_raw_frames(episodes, transform)
+        return
     todo = [e for e in episodes if e.image_features is None and e.images is not None]
     bar = tqdm(total=sum(len(e) for e in todo), desc="encoding frames", unit="frame",
                disable=not progress)

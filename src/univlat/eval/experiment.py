@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from univlat.config import make_config
+from univlat.config import backbone_kind_for, make_config
 from univlat.data.windows import WindowDataset
 from univlat.eval.results import ResultsLog, rollout_key
 from univlat.eval.tables import ABLATION_VARIANTS, MAIN_VARIANTS
@@ -73,12 +73,6 @@ class ExperimentSettings:
                       for s in seeds]
         base = {"demos": 50, "steps": 10000, "batch_size": 32}
         return cls(cells=tuple(cells), **{**base, **kw})
-
-
-def backbone_of(variant: str, default: str) -> str:
-    """A variant that brings its own backbone (the from-scratch baseline) keeps it."""
-    own = make_config("tiny", variant).backbone.kind
-    return own if own not in ("embedded", "toy") else default
 
 
 def record_or_reuse(data: Path, task: str, demos: int, workers: int, progress: bool) -> Path:
@@ -137,7 +131,7 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
         s.timings[f"{task}/record"] = round(time.time() - t0, 1)
         inputs: dict[str, tuple] = {}  # per backbone kind: episodes + normaliser
         for cell in todo:
-            kind = backbone_of(cell.variant, s.backbone)
+            kind = backbone_kind_for(cell.variant, s.backbone)
             cfg = make_config(s.preset, cell.variant, **{
                 "backbone.kind": kind, "optim.steps": s.steps, "optim.batch_size": s.batch_size,
                 "optim.lr": s.lr, "optim.seed": cell.seed}, **layout_overrides(layout))
@@ -174,7 +168,7 @@ def _episode_seeds(cell: Cell) -> list[int]:
 
 
 def _missing(cell: Cell, s: ExperimentSettings, done: set[tuple]) -> bool:
-    kind = backbone_of(cell.variant, s.backbone)
+    kind = backbone_kind_for(cell.variant, s.backbone)
     return any(rollout_key({"task": cell.task, "variant": cell.variant, "backbone": kind,
                             "seed": cell.seed, "episode": e}) not in done
                for e in _episode_seeds(cell))

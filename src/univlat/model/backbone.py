@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from univlat.config import BackboneConfig
+from univlat.model.scratch_encoder import ScratchImageEncoder
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +36,8 @@ class VisionLanguageBackbone(nn.Module):
 
     #: state-dict prefixes of frozen pretrained weights, which checkpoints do not duplicate
     frozen_prefixes: tuple[str, ...] = ("text_encoder.", "image_encoder.")
+    #: frames are encoded once and cached (a trainable encoder sets this True: see visual_cache)
+    needs_raw_frames = False
 
     def __init__(self, cfg: BackboneConfig, vl_dim: int, text_dim: int, image_dim: int) -> None:
         super().__init__()
@@ -224,9 +227,14 @@ class ToyBackbone(VisionLanguageBackbone):
         return f.flatten(2).transpose(1, 2)
 
 
-def build_backbone(cfg: BackboneConfig, vl_dim: int) -> VisionLanguageBackbone:
+def build_backbone(cfg: BackboneConfig, vl_dim: int
+                   ) -> VisionLanguageBackbone | ScratchImageEncoder:
+    """A frozen VL backbone, or (kind 'scratch') the baseline's trainable image encoder, which
+    gives one global feature instead of VL tokens and ignores `vl_dim`."""
     if cfg.kind == "embedded":
         return EmbeddedBackbone(cfg, vl_dim)
     if cfg.kind == "toy":
         return ToyBackbone(cfg, vl_dim)
-    raise ValueError(f"backbone.kind: expected 'embedded' or 'toy', got {cfg.kind!r}")
+    if cfg.kind == "scratch":
+        return ScratchImageEncoder(cfg)
+    raise ValueError(f"backbone.kind: expected 'embedded', 'toy' or 'scratch', got {cfg.kind!r}")

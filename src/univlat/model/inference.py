@@ -13,11 +13,11 @@ import torch
 
 from univlat.data.image_transforms import ViewTransform
 from univlat.data.normalize import Normalizer
-from univlat.model.policy import UniVLaTPolicy
+from univlat.model.policy import Policy
 
 
 class ChunkPredictor:
-    def __init__(self, policy: UniVLaTPolicy, normalizer: Normalizer | None) -> None:
+    def __init__(self, policy: Policy, normalizer: Normalizer | None) -> None:
         self.policy = policy.eval()
         self.normalizer = normalizer
         extras = normalizer.extras if normalizer is not None else {}

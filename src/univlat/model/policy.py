@@ -22,9 +22,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from univlat.config import PolicyConfig
+from univlat.config import ConfigError, PolicyConfig
 from univlat.model.action_head import FlowMatchingActionHead
 from univlat.model.backbone import BackboneOutput, VisionLanguageBackbone, build_backbone
+from univlat.model.diffusion_policy import DiffusionPolicy
 from univlat.model.predictive import (
     EMATeacher,
     FuturePredictors,
@@ -64,6 +65,9 @@ class UniVLaTPolicy(nn.Module):
                  backbone: VisionLanguageBackbone | None = None) -> None:
         super().__init__()
         self.cfg = cfg.validate()
+        if cfg.head.kind != "dit_flow":
+            raise ConfigError(f"UniVLaTPolicy is the DiT flow-matching policy; head.kind="
+                              f"{cfg.head.kind!r} is built by univlat.model.policy.build_policy")
         self.inference_only = inference_only
         self.backbone = backbone or build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
         self.action_head = FlowMatchingActionHead(cfg.head)
@@ -328,3 +332,16 @@ class UniVLaTPolicy(nn.Module):
         frozen = tuple(f"backbone.{p}" for p in self.backbone.frozen_prefixes)
         return {k: v for k, v in self.state_dict().items()
                 if not k.startswith(frozen) and not (inference_only and k.startswith(AUX_PREFIX))}
+
+
+#: every policy the trainer, checkpoints and `ChunkPredictor` handle (one interface)
+Policy = UniVLaTPolicy | DiffusionPolicy
+
+
+def build_policy(cfg: PolicyConfig, inference_only: bool = False,
+                 backbone: nn.Module | None = None) -> Policy:
+    """The policy `cfg.head.kind` names: the DiT flow head (Uni-VLaT and its ablations) or the
+    U-Net DDPM of the from-scratch Diffusion Policy baseline."""
+    if cfg.head.kind == "unet_ddpm":
+        return DiffusionPolicy(cfg, inference_only=inference_only, backbone=backbone)
+    return UniVLaTPolicy(cfg, inference_only=inference_only, backbone=backbone)

@@ -17,7 +17,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from univlat.config import make_config
+from univlat.config import backbone_kind_for, make_config
 from univlat.data.windows import WindowDataset
 from univlat.model.backbone import build_backbone
 from univlat.sim.evaluate import EvalSettings, evaluate
@@ -34,7 +34,8 @@ TASK_TITLES = {"backtap": "Back-Tap Walking", "sweeping": "Table Sweeping",
                "basket": "Basket Loading", "hugging": "Human-Robot Hugging",
                "cleanup": "Composed Cleanup"}
 VARIANT_TITLES = {"no_tactile": "No Tactile", "tactile_no_pred": "Tactile w/o Pred",
-                  "tactile_pred": "Tactile Pred", "univlat": "Uni-VLaT"}
+                  "tactile_pred": "Tactile Pred", "univlat": "Uni-VLaT",
+                  "diffusion_policy": "Diffusion Policy"}
 
 
 @dataclass
@@ -78,19 +79,21 @@ def run_benchmark(s: BenchmarkSettings) -> list[dict]:
             record_dataset(data, RecordSettings(task=task, episodes=s.demos, seed=0,
                                                 workers=s.workers, progress=s.progress))
         _timed(s, f"{task}/record", t0)
-        base = make_config(s.preset, "univlat", **{"backbone.kind": s.backbone},
-                           **layout_overrides(layout))
-        encoder = build_backbone(base.backbone, base.head.backbone_embedding_dim)
-        t0 = time.time()
-        episodes, normalizer = lerobot_training_inputs([data], base, layout, encoder,
-                                                       cache_dir=s.out_dir / "cache",
-                                                       progress=s.progress)
-        _timed(s, f"{task}/load+encode", t0)
+        inputs: dict[str, tuple] = {}  # per backbone kind: episodes + normaliser
         for variant in s.variants:
+            kind = backbone_kind_for(variant, s.backbone)  # the baseline brings its own
             cfg = make_config(s.preset, variant, **{
-                "backbone.kind": s.backbone, "optim.steps": s.steps,
+                "backbone.kind": kind, "optim.steps": s.steps,
                 "optim.batch_size": s.batch_size, "optim.lr": s.lr, "optim.seed": s.seed},
                 **layout_overrides(layout))
+            if kind not in inputs:
+                encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
+                t0 = time.time()
+                inputs[kind] = lerobot_training_inputs([data], cfg, layout, encoder,
+                                                       cache_dir=s.out_dir / "cache",
+                                                       progress=s.progress)
+                _timed(s, f"{task}/load+encode" + ("" if kind == s.backbone else f"/{kind}"), t0)
+            episodes, normalizer = inputs[kind]
             dataset = WindowDataset(episodes, history=cfg.tactile.history,
                                     horizon=cfg.prediction.horizon,
                                     chunk=cfg.head.action_horizon, normalizer=normalizer)

@@ -16,7 +16,7 @@ from safetensors.torch import load_file, save_file
 
 from univlat.config import PolicyConfig
 from univlat.data.normalize import Normalizer
-from univlat.model.policy import AUX_PREFIX, UniVLaTPolicy
+from univlat.model.policy import AUX_PREFIX, Policy, build_policy
 
 CONFIG, WEIGHTS, NORMALIZATION, STATE_DIR = ("config.json", "model.safetensors",
                                              "normalization.json", "training_state")
@@ -59,7 +59,7 @@ def write_atomically(final: Path, fill) -> Path:
     return final
 
 
-def save_model_files(directory: Path, model: UniVLaTPolicy, normalizer: Normalizer | None,
+def save_model_files(directory: Path, model: Policy, normalizer: Normalizer | None,
                      inference_only: bool = False) -> None:
     model.cfg.save(directory / CONFIG)
     state = {k: v.detach().cpu().contiguous()
@@ -71,7 +71,7 @@ def save_model_files(directory: Path, model: UniVLaTPolicy, normalizer: Normaliz
 
 
 def load_policy(path: str | Path, inference_only: bool = True,
-                device: str | torch.device = "cpu") -> tuple[UniVLaTPolicy, Normalizer | None]:
+                device: str | torch.device = "cpu") -> tuple[Policy, Normalizer | None]:
     """Rebuild a policy from a checkpoint or export directory.
 
     With `inference_only` the predictors and EMA teachers are never built, and their weights
@@ -82,7 +82,7 @@ def load_policy(path: str | Path, inference_only: bool = True,
         if not (path / name).is_file():
             raise CheckpointError(f"{path}: missing {name}; is this a univlat checkpoint?")
     cfg = PolicyConfig.load(path / CONFIG)
-    model = UniVLaTPolicy(cfg, inference_only=inference_only)
+    model = build_policy(cfg, inference_only=inference_only)
     try:
         state = load_file(str(path / WEIGHTS))
     except Exception as err:  # safetensors raises its own error types for corrupt files
@@ -94,7 +94,7 @@ def load_policy(path: str | Path, inference_only: bool = True,
     return model.to(device).eval(), normalizer
 
 
-def load_state(model: UniVLaTPolicy, state: dict[str, torch.Tensor], source: str) -> None:
+def load_state(model: Policy, state: dict[str, torch.Tensor], source: str) -> None:
     expected = model.checkpoint_state_dict()
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))

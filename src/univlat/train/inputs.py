@@ -1,5 +1,6 @@
-"""LeRobot datasets -> everything training needs: episodes with cached visual features, the
-normaliser (carrying the skin preprocessing and view transform a deployment must reuse)."""
+"""LeRobot datasets -> everything training needs: episodes with cached visual features (or, for
+a trainable image encoder, their uint8 frames), the normaliser (carrying the skin
+preprocessing and view transform a deployment must reuse)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from univlat.data.lerobot_source import load_episodes
 from univlat.data.normalize import Normalizer
 from univlat.data.visual_cache import cache_visual_features, default_cache_dir
 from univlat.model.backbone import VisionLanguageBackbone
+from univlat.model.scratch_encoder import ScratchImageEncoder
 from univlat.tactile.layout import SkinLayout
 from univlat.tactile.preprocess import TactilePreprocessor
 
@@ -25,11 +27,14 @@ def layout_overrides(layout: SkinLayout) -> dict:
 
 
 def lerobot_training_inputs(paths: Sequence[str | Path], cfg: PolicyConfig, layout: SkinLayout,
-                            encoder: VisionLanguageBackbone, deadband: float = 2.0,
-                            cache_dir: Path | bool | None = True, progress: bool = True
-                            ) -> tuple[list[Episode], Normalizer]:
+                            encoder: VisionLanguageBackbone | ScratchImageEncoder,
+                            deadband: float = 2.0, cache_dir: Path | bool | None = True,
+                            progress: bool = True) -> tuple[list[Episode], Normalizer]:
     """Read datasets through the one skin path, encode frames once, fit the normaliser.
 
+    With a trainable encoder (`encoder.needs_raw_frames`: backbone.kind 'scratch') frames are
+    not encoded but kept as uint8 in the deployment view transform, and windows deliver them
+    as `images` (B, V, 3, H, W).
     `cache_dir`: True for the default on-disk feature cache, a path, or False/None for none."""
     pre = TactilePreprocessor(layout, deadband=deadband)
     episodes = load_episodes(paths, pre, progress=progress)

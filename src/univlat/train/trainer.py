@@ -21,7 +21,7 @@ from univlat.config import PolicyConfig
 from univlat.data.normalize import Normalizer
 from univlat.data.windows import WindowDataset, collate_windows
 from univlat.model.backbone import VisionLanguageBackbone
-from univlat.model.policy import UniVLaTPolicy
+from univlat.model.policy import Policy, build_policy
 from univlat.train.checkpoint import (
     STATE_DIR,
     latest_checkpoint,
@@ -63,7 +63,7 @@ def _mixed_precision(precision: str) -> str:
 
 def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normalizer | None,
                  run: RunSettings, backbone: VisionLanguageBackbone | None = None
-                 ) -> tuple[UniVLaTPolicy, dict[str, float]]:
+                 ) -> tuple[Policy, dict[str, float]]:
     """Train (or resume) and return the unwrapped policy and the last logged metrics."""
     opt_cfg = cfg.optim
     accel = Accelerator(gradient_accumulation_steps=opt_cfg.grad_accum,
@@ -75,7 +75,10 @@ def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normaliz
         raise ValueError(f"optim.batch_size={opt_cfg.batch_size} must be a multiple of "
                          f"processes ({world}) x grad_accum ({opt_cfg.grad_accum})")
     set_seed(opt_cfg.seed)  # the same initial weights on every process
-    model = UniVLaTPolicy(cfg, backbone=backbone)
+    if run.init_head is not None and cfg.head.kind != "dit_flow":
+        raise ValueError(f"init_head: a released GR00T head fits the DiT flow head only, not "
+                         f"head.kind={cfg.head.kind!r} (variant {cfg.variant!r})")
+    model = build_policy(cfg, backbone=backbone)
     if run.init_head is not None:
         from univlat.model.pretrained import load_gr00t_action_head
 
@@ -96,7 +99,7 @@ def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normaliz
             start = _restore(ckpt, model, optimizer, scheduler, rank)
             log.info("resumed from %s at step %d", ckpt, start)
     model, optimizer = accel.prepare(model, optimizer)
-    policy: UniVLaTPolicy = accel.unwrap_model(model)
+    policy: Policy = accel.unwrap_model(model)
 
     sampler = StepBatchSampler(len(dataset), micro, world, rank, opt_cfg.seed,
                                start=start * opt_cfg.grad_accum)
@@ -161,7 +164,7 @@ def _jsonable_rng(state: dict) -> dict:
             "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]]}
 
 
-def save_checkpoint(out_dir: Path, step: int, policy: UniVLaTPolicy, optimizer, scheduler,
+def save_checkpoint(out_dir: Path, step: int, policy: Policy, optimizer, scheduler,
                     normalizer: Normalizer | None, accel: Accelerator, keep_last: int) -> Path:
     rng_all = gather_object([_rng_state()])  # one entry per process
     name = f"checkpoint-{step:07d}"
@@ -188,7 +191,7 @@ def save_checkpoint(out_dir: Path, step: int, policy: UniVLaTPolicy, optimizer, 
     return final
 
 
-def _restore(ckpt: Path, model: UniVLaTPolicy, optimizer, scheduler, rank: int) -> int:
+def _restore(ckpt: Path, model: Policy, optimizer, scheduler, rank: int) -> int:
     from safetensors.torch import load_file
 
     state = read_trainer_state(ckpt)
