@@ -54,7 +54,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from univlat.sim.benchmark import BenchmarkSettings, format_success_table, run_benchmark
+    from univlat.eval.benchmark import BenchmarkSettings, format_success_table, run_benchmark
 
     kw = {"out_dir": Path(args.out), "workers": args.workers, "progress": not args.quiet}
     for key in ("tasks", "variants", "demos", "eval_episodes", "steps", "batch_size"):
@@ -62,8 +62,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if value is not None:
             kw[key] = tuple(value) if isinstance(value, list) else value
     s = BenchmarkSettings.full(**kw) if args.full else BenchmarkSettings(**kw)
-    rows = run_benchmark(s)
-    print(format_success_table(rows))
+    records = run_benchmark(s)
+    print(format_success_table(records, s.variants))
     print(f"timings (s): {json.dumps(s.timings)}")
     print(f"results: {s.out_dir / 'results.md'}")
     return 0

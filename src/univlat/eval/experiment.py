@@ -76,8 +76,7 @@ class ExperimentSettings:
 
 
 def record_or_reuse(data: Path, task: str, demos: int, workers: int, progress: bool) -> Path:
-    from univlat.sim.benchmark import check_recording
-    from univlat.sim.record import RecordSettings, record_dataset
+    from univlat.sim.record import RecordSettings, check_recording, record_dataset
 
     if (data / "meta" / "info.json").exists():
         check_recording(data, task, demos)

@@ -160,3 +160,16 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
                "episode_events": [k["events"] for k in kept]}  # in dataset episode order
     (out / "meta" / "sim_recording.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def check_recording(data: Path, task: str, demos: int) -> None:
+    """A dataset left by an earlier run is reused only if it holds what this run asks for."""
+    meta = data / "meta" / "sim_recording.json"
+    if not meta.exists():
+        raise ValueError(f"{data}: exists but was not recorded by `univlat sim record` "
+                         f"(no {meta.name}); use another --out")
+    rec = json.loads(meta.read_text())
+    if rec.get("task") != task or rec.get("kept") != demos:
+        raise ValueError(f"{data}: holds {rec.get('kept')} demonstrations of "
+                         f"{rec.get('task')!r}, this run asks for {demos} of {task!r}; use "
+                         f"another --out or the same --demos")
