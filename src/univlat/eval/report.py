@@ -103,12 +103,18 @@ def write_report(results: Sequence[str | Path], out_dir: str | Path,
              f"{len(records)} closed-loop rollouts from {', '.join(map(str, results))}. Every "
              "rate: successes / rollouts and the 95 % Wilson interval in brackets. Avg.: the "
              "mean of per-task rates; its interval is Wilson's on the pooled rollouts.", ""]
-    for b in backbones:
-        main = [v for v in (*MAIN_VARIANTS, "diffusion_policy") if v in variants]
-        recs = [r for r in records if r.get("backbone", "embedded") == b]
-        if main and any(r["variant"] in main for r in recs):
-            parts += [f"## Success rates ({b} backbone)", "", success_table(
-                recs, [v for v in main if any(r["variant"] == v for r in recs)]), ""]
+    main = [v for v in (*MAIN_VARIANTS, "diffusion_policy") if v in variants]
+    per_variant = {v: {r.get("backbone", "embedded") for r in records if r["variant"] == v}
+                   for v in main}
+    if main and all(len(b) == 1 for b in per_variant.values()):
+        parts += ["## Success rates", "", success_table(records, main), ""]
+    else:  # a cross-backbone comparison: one table per backbone
+        for b in backbones:
+            recs = [r for r in records if r.get("backbone", "embedded") == b]
+            cols = [v for v in main if any(r["variant"] == v for r in recs)]
+            if cols:
+                parts += [f"## Success rates ({b} backbone)", "", success_table(recs, cols),
+                          ""]
     if variants & (set(ABLATION_VARIANTS) - {"univlat"}):
         parts += ["## Ablations", "", ablation_table(records), ""]
     stages = stage_table(records)
