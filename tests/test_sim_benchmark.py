@@ -53,7 +53,7 @@ def test_benchmark_runs_on_the_experiment_runner(monkeypatch, tmp_path):
     assert len(records) == 6 and asked[0] == (False, [100000, 100001, 100002])
     table = (tmp_path / "results.md").read_text()
     assert "| Back-Tap Walking | 0 % (0/3) [0-56] | 100 % (3/3) [44-100] |" in table
-    assert json.loads((tmp_path / "results.json").read_text())["settings"]["steps"] == 2400
+    assert json.loads((tmp_path / "results.json").read_text())["settings"]["steps"] == 3600
     run_benchmark(s)  # resumes: nothing left to run
     assert len(asked) == 2
 

@@ -81,7 +81,7 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
                    "full 20)")
     e.add_argument("--demos", type=int, default=None, help="demonstrations per task (quick 12, "
                    "full 50)")
-    e.add_argument("--steps", type=int, default=None, help="optimiser steps (quick 2400, "
+    e.add_argument("--steps", type=int, default=None, help="optimiser steps (quick 3600, "
                    "full 10000)")
     e.add_argument("--batch-size", type=int, default=None)
     e.add_argument("--lr", type=float, default=None)

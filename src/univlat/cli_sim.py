@@ -118,7 +118,7 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...])
     b.add_argument("--demos", type=int, default=None, help="demonstrations per task "
                    "(quick 12, full 50)")
     b.add_argument("--eval-episodes", type=int, default=None, help="quick 10, full 20")
-    b.add_argument("--steps", type=int, default=None, help="optimiser steps (quick 2400, "
+    b.add_argument("--steps", type=int, default=None, help="optimiser steps (quick 3600, "
                    "full 10000)")
     b.add_argument("--batch-size", type=int, default=None, help="quick 16, full 32")
     b.add_argument("--workers", type=int, default=2)

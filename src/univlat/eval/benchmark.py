@@ -1,7 +1,7 @@
 """`univlat bench`: the quick benchmark, the README's main job, on the experiment runner.
 
 Quick (~10-15 min on 2 CPU cores): Back-Tap Walking, no_tactile / tactile_no_pred / univlat on
-the embedded default backbone, 12 demonstrations, 2400 steps, 10 closed-loop rollouts each.
+the embedded default backbone, 12 demonstrations, 3600 steps, 10 closed-loop rollouts each.
 `full`: all five tasks and the paper's four main variants at a larger scale (hours on a CPU).
 
 It is `univlat experiment` with these cells: everything lands in `out_dir` (datasets under
@@ -30,7 +30,7 @@ class BenchmarkSettings:
     variants: tuple[str, ...] = QUICK_VARIANTS
     demos: int = 12
     eval_episodes: int = 10
-    steps: int = 2400  # at 1200, univlat still walked off unprompted in ~3 % of chunks
+    steps: int = 3600  # univlat: 0/10 at 1200 and 0-8/10 at 2400 (by recording), 10/10 here
     batch_size: int = 16
     lr: float = 3e-4
     preset: str = "tiny"

@@ -46,7 +46,7 @@ class ExperimentSettings:
     out_dir: Path = Path("runs/experiment")
     cells: tuple[Cell, ...] = ()
     demos: int = 12
-    steps: int = 2400
+    steps: int = 3600
     batch_size: int = 16
     lr: float = 3e-4
     preset: str = "tiny"
