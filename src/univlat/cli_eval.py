@@ -71,7 +71,7 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     e = sub.add_parser("experiment", help="tasks x variants x seeds: demonstrations, training, "
                        "closed-loop rollouts (resumable), then the report", formatter_class=fmt)
     e.add_argument("--profile", default="quick", choices=["quick", "full"],
-                   help="quick: Back-Tap, 3 variants, 10 rollouts (CPU, ~15 min); full: the "
+                   help="quick: Back-Tap, 3 variants, 10 rollouts (CPU, ~16 min); full: the "
                    "paper's matrix (5 tasks x 4 variants x 20, ablations x 10, DP baseline)")
     e.add_argument("--out", default="runs/experiment", help="output directory (resumes)")
     e.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=None)

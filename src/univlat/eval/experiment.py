@@ -5,7 +5,7 @@ Resumable at every level: a task's recorded dataset is reused (if it holds what 
 trained checkpoint is reused, and only rollouts missing from the results file are run, so an
 interrupted experiment picks up where it stopped without repeating a finished rollout.
 
-Profiles: `quick` (CPU, about 15 minutes: Back-Tap, three main variants, one seed, 10
+Profiles: `quick` (CPU, about 16 minutes: Back-Tap, three main variants, one seed, 10
 rollouts) and `full` (the paper's protocol: five tasks x the four main variants at 20 rollouts,
 the three ablations on Table Sweeping and Back-Tap at 10, and the from-scratch Diffusion Policy
 baseline, whose chunks the validity check screens as on the robot).
