@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from univlat.config import make_config
+from univlat.config import backbone_kind_for, make_config
 from univlat.data.image_transforms import ViewTransform
 from univlat.data.normalize import Normalizer, compute_stats
-from univlat.model.policy import UniVLaTPolicy
+from univlat.model.policy import build_policy
 from univlat.tactile.layout import jq_garment
 from univlat.tactile.preprocess import TactilePreprocessor
 from univlat.train.checkpoint import save_model_files, write_atomically
@@ -25,8 +25,9 @@ def write_untrained_checkpoint(path: str | Path, variant: str = "univlat", prese
                                backbone: str = "toy", image_size: int = 32,
                                with_skin_path: bool = True, seed: int = 0) -> Path:
     torch.manual_seed(seed)
-    cfg = make_config(preset, variant, **{"backbone.kind": backbone, "head.dropout": 0.0})
-    model = UniVLaTPolicy(cfg).eval()
+    cfg = make_config(preset, variant, **{"backbone.kind": backbone_kind_for(variant, backbone),
+                                          "head.dropout": 0.0})
+    model = build_policy(cfg).eval()
     rng = np.random.default_rng(seed)
     stats = {"state": compute_stats(rng.normal(size=(50, cfg.state_dim))),
              "action": compute_stats(rng.uniform(-0.3, 0.3, size=(50, cfg.action_dim))),
