@@ -57,6 +57,7 @@ class LoopStats:
                 "lateness_ms_p50": pct(self.lateness_ms, 50),
                 "lateness_ms_p99": pct(self.lateness_ms, 99),
                 "lateness_ms_max": max(self.lateness_ms) if self.lateness_ms else None,
+                "tick_work_ms_p99": pct(self.tick_work_ms, 99),
                 "requests": self.requests, "chunks_accepted": self.accepted,
                 "chunks_rejected": self.rejected, "requests_failed": self.failed,
                 "inference_ms_p50": pct(self.inference_ms, 50),
@@ -88,7 +89,6 @@ class DeploymentLoop:
         self._results: queue.Queue = queue.Queue(maxsize=1)
         self._stop = threading.Event()
         self._awaiting_first: float | None = None  # obs time of the chunk just swapped in
-        self.on_tick: Callable[[int, np.ndarray | None], None] | None = None
 
     # ---------------------------------------------------------------- inference thread
     def _infer_worker(self) -> None:
@@ -133,8 +133,6 @@ class DeploymentLoop:
                 self.stats.first_token_delay_ms.append((self.clock() - self._awaiting_first)
                                                        * 1e3)
                 self._awaiting_first = None
-        if self.on_tick is not None:
-            self.on_tick(self.stats.ticks, token)
         if sch.should_request(now):
             t_obs = self.clock()
             try:

@@ -69,10 +69,6 @@ class ChunkScheduler:
         self._blend_from: tuple[_Chunk, int] | None = None  # (old chunk, tick of the swap)
 
     # ---------------------------------------------------------------- requests
-    @property
-    def has_chunk(self) -> bool:
-        return bool(self.chunks)
-
     def should_request(self, now: float) -> bool:
         if self.pending:
             return False

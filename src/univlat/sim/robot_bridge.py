@@ -129,8 +129,7 @@ class SimRobotBridge:
         for k in range(skin_from, len(frames)):
             for dev, counts in frames[k].items():
                 self.skin_pub.send(pack_skin_frame(dev, counts, times[k]))
-        if self.env.settings.camera and (self.env.step_index - 1) % \
-                self.env.settings.camera_every == 0:
+        if self.env.settings.camera and self.env.step_index % self.env.settings.camera_every == 0:
             views = {v: obs[f"observation.images.{v}"] for v in VIEW_NAMES}
             self.cam_pub.send(pack_camera_frame(views, self.env.time))
         return len(frames)
