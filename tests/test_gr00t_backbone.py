@@ -7,9 +7,6 @@ CI) on the same frames and text."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +16,8 @@ import torch
 pytest.importorskip("transformers")
 pytest.importorskip("cv2")
 
+from transformers_low_end import needs_low_end, run_under_low_end
+
 from univlat.config import BackboneConfig
 from univlat.model.gr00t.images import ImageSettings
 from univlat.model.gr00t.processor import Gr00tProcessor
@@ -26,7 +25,6 @@ from univlat.model.gr00t.tiny import TINY_RELEASE, make_tiny_gr00t, weights_chec
 from univlat.model.qwen3vl_backbone import Qwen3VLBackbone, build_qwen3vl
 
 FIXTURE = Path(__file__).parent / "fixtures" / "gr00t_n17_backbone_reference.npz"
-LOW_END = Path(__file__).resolve().parents[1] / ".ci" / "transformers-5.5.4"
 
 
 @pytest.fixture(scope="module")
@@ -92,21 +90,7 @@ def test_features_are_the_last_kept_layers_output_before_the_final_norm(tiny, re
     assert len(bb.model.model.language_model.layers) == TINY_RELEASE["select_layer"]
 
 
-@pytest.mark.skipif(not LOW_END.is_dir(), reason=f"the low end of the transformers range is not "
-                    f"installed at {LOW_END} (.ci/run installs it with pip install --target)")
+@needs_low_end
 def test_the_low_end_of_the_transformers_range_gives_the_same_outputs(tmp_path):
-    """The same tests, run under transformers 5.5.4 in a subprocess. The `kernels` package
-    the high end installs is hidden there: 5.5.4 cannot build its kernel table with it."""
-    shadow = tmp_path / "shadow" / "kernels"
-    shadow.mkdir(parents=True)
-    (shadow / "__init__.py").write_text("raise ImportError('hidden from transformers 5.5.4')\n")
-    path = os.pathsep.join([str(shadow.parent), str(LOW_END), os.environ.get("PYTHONPATH", "")])
-    env = {**os.environ, "PYTHONPATH": path}
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                           __file__, "-k", "match_upstream"], env=env, capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
-    version = subprocess.run([sys.executable, "-c", "import transformers; "
-                              "print(transformers.__version__)"], env=env, capture_output=True,
-                             text=True).stdout.strip()
-    assert version == "5.5.4", version
+    """The same tests, run under transformers 5.5.4 in a subprocess."""
+    run_under_low_end(__file__, "match_upstream", tmp_path)

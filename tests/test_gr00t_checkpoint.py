@@ -150,7 +150,7 @@ def test_a_missing_model_name_says_what_to_download(tiny, tmp_path):
     cfg = json.loads((ckpt / "config.json").read_text())
     cfg["model_name"] = "nvidia/not-in-this-cache"
     (ckpt / "config.json").write_text(json.dumps(cfg))
-    from univlat.model.gr00t.processor import ModelNotFoundError
+    from univlat.model.hub import ModelNotFoundError
 
     with pytest.raises(ModelNotFoundError, match="hf download nvidia/not-in-this"):
         load_gr00t(ckpt, "no_tactile", download=False)

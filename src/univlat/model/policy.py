@@ -40,56 +40,33 @@ AUX_PREFIX = "tactile_aux."
 
 
 class TactileAux(nn.Module):
-    """Training-only modules: the future-latent predictors and the EMA teachers."""
+    """Training-only modules: the future-latent predictors and the EMA teachers (of the online
+    tactile spatial encoder and of the online proprio encoder)."""
 
-    def __init__(self, cfg: PolicyConfig, head: FlowMatchingActionHead,
-                 tactile: TactilePathway | None, visual_dim: int) -> None:
+    def __init__(self, cfg: PolicyConfig, context_dim: int, tactile_spatial: nn.Module | None,
+                 state_encoder: nn.Module | None, visual_dim: int) -> None:
         super().__init__()
-        p, W = cfg.prediction, cfg.head.width
-        context_dim = {
-            "post_dit": cfg.head.output_dim,
-            "pre_dit": W,
-            "multimodal_input": (W if cfg.use_tactile else 0) + W + cfg.head.backbone_embedding_dim,
-        }[p.context]
+        p, W = cfg.prediction, cfg.token_width
         dims = {"tactile": W, "proprio": W, "visual": visual_dim}
         self.predictors = FuturePredictors(p, context_dim, {m: dims[m] for m in p.modalities})
         if "tactile" in p.modalities:
-            assert tactile is not None
-            self.tactile_target = EMATeacher(tactile.spatial)
+            assert tactile_spatial is not None
+            self.tactile_target = EMATeacher(tactile_spatial)
         if "proprio" in p.modalities:
-            self.state_target = EMATeacher(head.state_encoder)
+            assert state_encoder is not None
+            self.state_target = EMATeacher(state_encoder)
 
 
-class UniVLaTPolicy(nn.Module):
-    def __init__(self, cfg: PolicyConfig, inference_only: bool = False,
-                 backbone: VisionLanguageBackbone | None = None,
-                 action_head: FlowMatchingActionHead | None = None) -> None:
-        """`backbone` and `action_head` may be given already built (and loaded: a released
-        checkpoint's); the tactile pathway and the predictors are always built here, and the
-        EMA teachers copy the action head's state encoder as it is then."""
-        super().__init__()
-        self.cfg = cfg.validate()
-        if cfg.head.kind != "dit_flow":
-            raise ConfigError(f"UniVLaTPolicy is the DiT flow-matching policy; head.kind="
-                              f"{cfg.head.kind!r} is built by univlat.model.policy.build_policy")
-        self.inference_only = inference_only
-        self.backbone = backbone or build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
-        self.action_head = action_head or FlowMatchingActionHead(cfg.head)
-        self.tactile = TactilePathway(cfg.tactile, cfg.head.width) if cfg.use_tactile else None
-        self.tactile_aux = None
-        if cfg.prediction.modalities and not inference_only:
-            self.tactile_aux = TactileAux(cfg, self.action_head, self.tactile,
-                                          self.backbone.visual_latent_dim)
+class TactileAnchoredPrediction:
+    """What both policies (the DiT's and pi0.5's) share: the batch contract, the action masks,
+    the future-latent targets and losses, the EMA teachers, the checkpoint state.
 
-    # -- inputs ----------------------------------------------------------------------------------
-    def _embodiment(self, B: int, device: torch.device) -> torch.Tensor:
-        return torch.full((B,), self.cfg.head.embodiment_id, dtype=torch.long, device=device)
+    A policy provides `cfg`, `backbone`, `tactile`, `tactile_aux`, `_context(pre, out)`, the
+    online proprio encoder (`_proprio_online`) and how it encodes states
+    (`_proprio_latent(module, states (B, K, Ds), pre)`)."""
 
-    def _pad_state(self, state: torch.Tensor) -> torch.Tensor:
-        if state.shape[-1] != self.cfg.state_dim:
-            raise ValueError(f"state: expected last dimension {self.cfg.state_dim}, got shape "
-                             f"{tuple(state.shape)}")
-        return F.pad(state.float(), (0, self.cfg.head.max_state_dim - state.shape[-1]))
+    cfg: PolicyConfig
+    tactile_aux: TactileAux | None
 
     def required_keys(self, training: bool) -> list[str]:
         """Batch keys this variant reads ('a|b' = either)."""
@@ -112,6 +89,165 @@ class UniVLaTPolicy(nn.Module):
         for key in ("state", "tactile"):
             if key in batch and not bool(torch.isfinite(batch[key]).all()):
                 raise ValueError(f"batch[{key!r}]: contains NaN or Inf")
+
+    def _action_masks(self, batch: dict, B: int, device: torch.device
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        H, Da = self.cfg.head.action_horizon, self.cfg.action_dim
+        Dmax = self.cfg.head.max_action_dim
+        step_valid = torch.ones(B, H, dtype=torch.bool, device=device)
+        if "action_is_pad" in batch:
+            step_valid = ~batch["action_is_pad"].to(device).bool()
+        dim_valid = torch.zeros(B, Dmax, dtype=torch.bool, device=device)
+        dim_valid[:, :Da] = True
+        if "action_dim_mask" in batch:
+            dim_valid[:, :Da] &= batch["action_dim_mask"].to(device).bool()
+        return step_valid, dim_valid
+
+    def _targets(self, batch: dict, pre: dict, device: torch.device) -> dict[str, torch.Tensor]:
+        """Stop-gradient targets (B, K, D) per active modality; deltas from t when configured."""
+        aux, p = self.tactile_aux, self.cfg.prediction
+        targets: dict[str, torch.Tensor] = {}
+        delta = p.targets == "delta"
+        with torch.no_grad():
+            if "tactile" in p.modalities:
+                fut = batch["tactile_future"].to(device).float()  # (B, K, F)
+                targets["tactile"] = aux.tactile_target(fut).mean(dim=-2)  # mean of 8 tokens
+                if delta:
+                    now = aux.tactile_target(batch["tactile"][:, -1].to(device).float())
+                    targets["tactile"] = targets["tactile"] - now.mean(dim=-2)[:, None]
+            if "proprio" in p.modalities:
+                fut = batch["state_future"].to(device)
+                z = self._proprio_latent(aux.state_target, fut, pre)  # (B, K, W)
+                if delta:
+                    z = z - self._proprio_latent(aux.state_target, pre["state"][:, None], pre)
+                targets["proprio"] = z
+            if "visual" in p.modalities:
+                z = self._future_visual_latents(batch, device)
+                if delta:
+                    z = z - pre["vlo"].visual_latent[:, None].float()
+                targets["visual"] = z
+        return targets
+
+    def _future_visual_latents(self, batch: dict, device: torch.device) -> torch.Tensor:
+        if "visual_future_latent" in batch:
+            return batch["visual_future_latent"].to(device).float()
+        if "images_future" not in batch:
+            raise KeyError("batch: visual prediction needs 'visual_future_latent' (B, K, Dv) or "
+                           "'images_future' (B, K, V, 3, H, W)")
+        imgs = batch["images_future"]
+        B, K = imgs.shape[:2]
+        feats = self.backbone.encode_images(imgs.flatten(0, 1)).to(device)
+        mask = batch.get("image_mask")
+        mask = (torch.ones(B, imgs.shape[2], dtype=torch.bool, device=device) if mask is None
+                else mask.to(device).bool())
+        mask = mask[:, None].expand(B, K, -1).flatten(0, 1)
+        return self.backbone.visual_latent(feats, mask).view(B, K, -1)
+
+    def _prediction_losses(self, batch: dict, pre: dict, out: torch.Tensor, monitors: bool):
+        device = out.device
+        context = self._context(pre, out)
+        preds = self.tactile_aux.predictors(context)
+        targets = self._targets(batch, pre, device)
+        K = self.cfg.prediction.horizon
+        valid = torch.ones(context.shape[0], K, dtype=torch.bool, device=device)
+        if "future_is_pad" in batch:
+            valid = ~batch["future_is_pad"].to(device).bool()
+        losses = {m: latent_loss(preds[m].float(), targets[m], valid, self.cfg.prediction.beta)
+                  for m in preds}
+        mons: dict[str, torch.Tensor] = {}
+        if monitors:
+            mons.update(collapse_monitors(context.detach(), "monitor/context"))
+            for m in preds:
+                mons.update(collapse_monitors(targets[m][valid], f"monitor/target_{m}"))
+                mons.update(collapse_monitors(preds[m].detach()[valid], f"monitor/pred_{m}"))
+        return losses, mons
+
+    def _teachers(self) -> list[tuple[str, EMATeacher, nn.Module]]:
+        """(modality, EMA teacher, online encoder it follows) for each teacher built."""
+        aux, out = self.tactile_aux, []
+        if aux is not None and hasattr(aux, "tactile_target"):
+            out.append(("tactile", aux.tactile_target, self.tactile.spatial))
+        if aux is not None and hasattr(aux, "state_target"):
+            out.append(("proprio", aux.state_target, self._proprio_online))
+        return out
+
+    @torch.no_grad()
+    def update_teachers(self) -> None:
+        """EMA step of the tactile and proprio teachers; call once per optimiser step."""
+        for _, teacher, online in self._teachers():
+            teacher.update(online, self.cfg.prediction.ema_decay)
+
+    @torch.no_grad()
+    def reset_teachers(self) -> None:
+        """Make each EMA teacher an exact copy of its online encoder (after loading weights)."""
+        for _, teacher, online in self._teachers():
+            teacher.module.load_state_dict(online.state_dict())
+
+    @torch.no_grad()
+    def teacher_distances(self) -> dict[str, torch.Tensor]:
+        return {f"monitor/ema_dist_{m}": teacher.distance(online)
+                for m, teacher, online in self._teachers()}
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def checkpoint_state_dict(self, inference_only: bool = False) -> dict[str, torch.Tensor]:
+        """Everything but the frozen pretrained encoders (they come from their own packages or
+        base checkpoints); without `tactile_aux.` for a deployment export."""
+        frozen = tuple(f"backbone.{p}" for p in self.backbone.frozen_prefixes)
+        return {k: v for k, v in self.state_dict().items()
+                if not k.startswith(frozen) and not (inference_only and k.startswith(AUX_PREFIX))}
+
+
+class UniVLaTPolicy(TactileAnchoredPrediction, nn.Module):
+    def __init__(self, cfg: PolicyConfig, inference_only: bool = False,
+                 backbone: VisionLanguageBackbone | None = None,
+                 action_head: FlowMatchingActionHead | None = None) -> None:
+        """`backbone` and `action_head` may be given already built (and loaded: a released
+        checkpoint's); the tactile pathway and the predictors are always built here, and the
+        EMA teachers copy the action head's state encoder as it is then."""
+        super().__init__()
+        self.cfg = cfg.validate()
+        if cfg.head.kind != "dit_flow":
+            raise ConfigError(f"UniVLaTPolicy is the DiT flow-matching policy; head.kind="
+                              f"{cfg.head.kind!r} is built by univlat.model.policy.build_policy")
+        self.inference_only = inference_only
+        self.backbone = backbone or build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
+        self.action_head = action_head or FlowMatchingActionHead(cfg.head)
+        self.tactile = TactilePathway(cfg.tactile, cfg.head.width) if cfg.use_tactile else None
+        self.tactile_aux = None
+        if cfg.prediction.modalities and not inference_only:
+            W = cfg.head.width
+            context_dim = {
+                "post_dit": cfg.head.output_dim,
+                "pre_dit": W,
+                "multimodal_input": ((W if cfg.use_tactile else 0) + W
+                                     + cfg.head.backbone_embedding_dim),
+            }[cfg.prediction.context]
+            self.tactile_aux = TactileAux(
+                cfg, context_dim, self.tactile.spatial if self.tactile is not None else None,
+                self.action_head.state_encoder, self.backbone.visual_latent_dim)
+
+    # -- the proprio teacher follows the head's (per-embodiment) state encoder -------------------
+    @property
+    def _proprio_online(self) -> nn.Module:
+        return self.action_head.state_encoder
+
+    def _proprio_latent(self, encoder: nn.Module, states: torch.Tensor, pre: dict
+                        ) -> torch.Tensor:
+        return encoder(self._pad_state(states), pre["emb"])
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def _embodiment(self, B: int, device: torch.device) -> torch.Tensor:
+        return torch.full((B,), self.cfg.head.embodiment_id, dtype=torch.long, device=device)
+
+    def _pad_state(self, state: torch.Tensor) -> torch.Tensor:
+        if state.shape[-1] == self.cfg.head.max_state_dim:  # padded already
+            return state.float()
+        if state.shape[-1] != self.cfg.state_dim:
+            raise ValueError(f"state: expected last dimension {self.cfg.state_dim}, got shape "
+                             f"{tuple(state.shape)}")
+        return F.pad(state.float(), (0, self.cfg.head.max_state_dim - state.shape[-1]))
 
     @property
     def device(self) -> torch.device:
@@ -178,19 +314,6 @@ class UniVLaTPolicy(nn.Module):
         losses["loss"] = total
         return losses
 
-    def _action_masks(self, batch: dict, B: int, device: torch.device
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
-        H, Da = self.cfg.head.action_horizon, self.cfg.action_dim
-        Dmax = self.cfg.head.max_action_dim
-        step_valid = torch.ones(B, H, dtype=torch.bool, device=device)
-        if "action_is_pad" in batch:
-            step_valid = ~batch["action_is_pad"].to(device).bool()
-        dim_valid = torch.zeros(B, Dmax, dtype=torch.bool, device=device)
-        dim_valid[:, :Da] = True
-        if "action_dim_mask" in batch:
-            dim_valid[:, :Da] &= batch["action_dim_mask"].to(device).bool()
-        return step_valid, dim_valid
-
     def _context(self, pre: dict, out: torch.Tensor) -> torch.Tensor:
         ctx = self.cfg.prediction.context
         n = self.cfg.tactile.num_tokens if self.tactile is not None else 0
@@ -205,91 +328,6 @@ class UniVLaTPolicy(nn.Module):
         if pre["tactile_tok"] is not None:
             parts.insert(0, pre["tactile_tok"].mean(dim=1))
         return torch.cat(parts, dim=-1)
-
-    def _targets(self, batch: dict, pre: dict, device: torch.device) -> dict[str, torch.Tensor]:
-        """Stop-gradient targets (B, K, D) per active modality; deltas from t when configured."""
-        aux, p = self.tactile_aux, self.cfg.prediction
-        targets: dict[str, torch.Tensor] = {}
-        delta = p.targets == "delta"
-        with torch.no_grad():
-            if "tactile" in p.modalities:
-                fut = batch["tactile_future"].to(device).float()  # (B, K, F)
-                targets["tactile"] = aux.tactile_target(fut).mean(dim=-2)  # mean of 8 tokens
-                if delta:
-                    now = aux.tactile_target(batch["tactile"][:, -1].to(device).float())
-                    targets["tactile"] = targets["tactile"] - now.mean(dim=-2)[:, None]
-            if "proprio" in p.modalities:
-                fut = self._pad_state(batch["state_future"].to(device))
-                z = aux.state_target(fut, pre["emb"])  # (B, K, W)
-                if delta:
-                    z = z - aux.state_target(pre["state"][:, None], pre["emb"])
-                targets["proprio"] = z
-            if "visual" in p.modalities:
-                z = self._future_visual_latents(batch, device)
-                if delta:
-                    z = z - pre["vlo"].visual_latent[:, None].float()
-                targets["visual"] = z
-        return targets
-
-    def _future_visual_latents(self, batch: dict, device: torch.device) -> torch.Tensor:
-        if "visual_future_latent" in batch:
-            return batch["visual_future_latent"].to(device).float()
-        if "images_future" not in batch:
-            raise KeyError("batch: visual prediction needs 'visual_future_latent' (B, K, Dv) or "
-                           "'images_future' (B, K, V, 3, H, W)")
-        imgs = batch["images_future"]
-        B, K = imgs.shape[:2]
-        feats = self.backbone.encode_images(imgs.flatten(0, 1)).to(device)
-        mask = batch.get("image_mask")
-        mask = (torch.ones(B, imgs.shape[2], dtype=torch.bool, device=device) if mask is None
-                else mask.to(device).bool())
-        mask = mask[:, None].expand(B, K, -1).flatten(0, 1)
-        return self.backbone.visual_latent(feats, mask).view(B, K, -1)
-
-    def _prediction_losses(self, batch: dict, pre: dict, out: torch.Tensor, monitors: bool):
-        device = out.device
-        context = self._context(pre, out)
-        preds = self.tactile_aux.predictors(context)
-        targets = self._targets(batch, pre, device)
-        K = self.cfg.prediction.horizon
-        valid = torch.ones(context.shape[0], K, dtype=torch.bool, device=device)
-        if "future_is_pad" in batch:
-            valid = ~batch["future_is_pad"].to(device).bool()
-        losses = {m: latent_loss(preds[m].float(), targets[m], valid, self.cfg.prediction.beta)
-                  for m in preds}
-        mons: dict[str, torch.Tensor] = {}
-        if monitors:
-            mons.update(collapse_monitors(context.detach(), "monitor/context"))
-            for m in preds:
-                mons.update(collapse_monitors(targets[m][valid], f"monitor/target_{m}"))
-                mons.update(collapse_monitors(preds[m].detach()[valid], f"monitor/pred_{m}"))
-        return losses, mons
-
-    def _teachers(self) -> list[tuple[str, EMATeacher, nn.Module]]:
-        """(modality, EMA teacher, online encoder it follows) for each teacher built."""
-        aux, out = self.tactile_aux, []
-        if aux is not None and hasattr(aux, "tactile_target"):
-            out.append(("tactile", aux.tactile_target, self.tactile.spatial))
-        if aux is not None and hasattr(aux, "state_target"):
-            out.append(("proprio", aux.state_target, self.action_head.state_encoder))
-        return out
-
-    @torch.no_grad()
-    def update_teachers(self) -> None:
-        """EMA step of the tactile and proprio teachers; call once per optimiser step."""
-        for _, teacher, online in self._teachers():
-            teacher.update(online, self.cfg.prediction.ema_decay)
-
-    @torch.no_grad()
-    def reset_teachers(self) -> None:
-        """Make each EMA teacher an exact copy of its online encoder (after loading weights)."""
-        for _, teacher, online in self._teachers():
-            teacher.module.load_state_dict(online.state_dict())
-
-    @torch.no_grad()
-    def teacher_distances(self) -> dict[str, torch.Tensor]:
-        return {f"monitor/ema_dist_{m}": teacher.distance(online)
-                for m, teacher, online in self._teachers()}
 
     # -- deployment ------------------------------------------------------------------------------
     @torch.no_grad()
@@ -334,17 +372,6 @@ class UniVLaTPolicy(nn.Module):
                                     weights[..., None] * mask, max_guidance)
             x = x + v / steps
         return x[..., :Da]
-
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        return [p for p in self.parameters() if p.requires_grad]
-
-    def checkpoint_state_dict(self, inference_only: bool = False) -> dict[str, torch.Tensor]:
-        """Everything but the frozen pretrained encoders (they come from their own packages or
-        base checkpoints); without `tactile_aux.` for a deployment export."""
-        frozen = tuple(f"backbone.{p}" for p in self.backbone.frozen_prefixes)
-        return {k: v for k, v in self.state_dict().items()
-                if not k.startswith(frozen) and not (inference_only and k.startswith(AUX_PREFIX))}
-
 
 #: every policy the trainer, checkpoints and `ChunkPredictor` handle (one interface)
 Policy = UniVLaTPolicy | DiffusionPolicy

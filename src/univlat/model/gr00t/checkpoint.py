@@ -21,17 +21,16 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import safe_open
 from torch import nn
 
 from univlat.config import PolicyConfig
 from univlat.data.normalize import Normalizer
+from univlat.model import release_io
 from univlat.model.action_head import FlowMatchingActionHead
 from univlat.model.gr00t.images import ImageSettings
 from univlat.model.gr00t.processor import (
@@ -59,6 +58,20 @@ from univlat.model.qwen3vl_backbone import (
     rebuild_rope,
     resolve_dtype,
 )
+from univlat.model.release_io import (
+    SHARD_BYTES,
+    CheckpointLayoutError,
+    LoadReport,
+    StoredTensor,
+    assign_module,
+    check_layout,
+    iter_tensors,
+    no_meta,
+    read_json,
+    read_tensor,
+    weight_files,
+    write_weights,
+)
 
 log = logging.getLogger(__name__)
 BACKBONE, HEAD, TACTILE = "backbone.model.", "action_head.", "tactile."
@@ -68,30 +81,6 @@ WRAPPERS = ("_groot_model.",)  # LeRobot's GrootPolicy saves the model under thi
 #: released tensors that may be left unused, and why
 IGNORED = {LM_HEAD: "the unused LM head, tied to the token embedding (checked equal)"}
 UNIVLAT_SECTION = "univlat"  # our PolicyConfig inside a fine-tune's config.json
-INDEX = "model.safetensors.index.json"
-SHARD_BYTES = 4 * 2**30
-
-
-class CheckpointLayoutError(ValueError):
-    """The checkpoint does not have the released layout; the message names the key."""
-
-
-@dataclass
-class StoredTensor:
-    file: Path
-    key: str  # as stored (wrapper prefix included)
-    dtype: torch.dtype
-    shape: tuple[int, ...]
-
-
-@dataclass
-class LoadReport:
-    loaded: list[str] = field(default_factory=list)
-    ignored: dict[str, str] = field(default_factory=dict)
-    new: list[str] = field(default_factory=list)  # ours, keeping their initialisation
-    widened: int = 0  # tensors cast bf16 -> fp32 (exactly)
-    file_bytes: int = 0
-    stored_dtypes: dict[str, str] = field(default_factory=dict)  # name -> dtype in the file
 
 
 @dataclass
@@ -137,30 +126,19 @@ class Gr00tAssets:
         return Normalizer(stats, {"state": mode, "action": mode, "tactile": "identity"})
 
 
-def _json(path: Path, what: str, required: bool = True) -> dict:
-    if not path.is_file():
-        if required:
-            raise CheckpointLayoutError(f"{path}: missing ({what})")
-        return {}
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise CheckpointLayoutError(f"{path}: not valid JSON ({err})") from err
-
-
 def read_assets(path: str | Path, tag: str = DEFAULT_TAG, download: bool = True,
                 processor: bool = True) -> Gr00tAssets:
     path = Path(path)
     release = read_release_config(path)
-    proc_cfg = _json(path / PROCESSOR_CONFIG, "the processor's settings")
+    proc_cfg = read_json(path / PROCESSOR_CONFIG, "the processor's settings")
     kwargs = proc_cfg.get("processor_kwargs", proc_cfg)
-    ids = {**BUILTIN_EMBODIMENT_IDS, **_json(path / EMBODIMENT_IDS, "embodiment indices",
+    ids = {**BUILTIN_EMBODIMENT_IDS, **read_json(path / EMBODIMENT_IDS, "embodiment indices",
                                              required=False)}
     if tag not in ids:
         raise CheckpointLayoutError(f"{path / EMBODIMENT_IDS}: no embodiment {tag!r}; have "
                                     f"{sorted(ids)}")
     model_dir = resolve_model_dir(str(release.get("model_name", "")), path, download)
-    assets = Gr00tAssets(path, release, kwargs, _json(path / STATISTICS, "statistics",
+    assets = Gr00tAssets(path, release, kwargs, read_json(path / STATISTICS, "statistics",
                                                       required=False), ids, model_dir, tag)
     if processor:
         assets.processor = Gr00tProcessor.from_model_dir(
@@ -170,103 +148,13 @@ def read_assets(path: str | Path, tag: str = DEFAULT_TAG, download: bool = True,
 
 
 # ------------------------------------------------------------------ tensors in the file
-def weight_files(path: Path) -> list[Path]:
-    index = path / INDEX
-    if index.is_file():
-        files = sorted(set(_json(index, "the shard index")["weight_map"].values()))
-        missing = [f for f in files if not (path / f).is_file()]
-        if missing:
-            raise CheckpointLayoutError(f"{path}: shards {missing} named in {INDEX} are missing")
-        return [path / f for f in files]
-    if (path / "model.safetensors").is_file():
-        return [path / "model.safetensors"]
-    raise CheckpointLayoutError(f"{path}: no model.safetensors or {INDEX}")
-
-
 def read_headers(path: Path) -> dict[str, StoredTensor]:
-    """Names (wrapper prefix removed), dtypes and shapes, from the headers only."""
-    out: dict[str, StoredTensor] = {}
-    for f in weight_files(path):
-        with safe_open(str(f), framework="pt") as fh:
-            for key in fh.keys():  # noqa: SIM118 - safe_open has no __iter__
-                name = key
-                for wrapper in WRAPPERS:
-                    name = name.removeprefix(wrapper)
-                if name in out:
-                    raise CheckpointLayoutError(f"{path}: tensor {name!r} stored twice "
-                                                f"({out[name].file.name}, {f.name})")
-                sl = fh.get_slice(key)
-                out[name] = StoredTensor(f, key, _DTYPES[sl.get_dtype()], tuple(sl.get_shape()))
-    return out
+    """Names (LeRobot's wrapper prefix removed), dtypes and shapes, from the headers only."""
+    return release_io.read_headers(path, WRAPPERS)
 
 
-_DTYPES = {"BF16": torch.bfloat16, "F16": torch.float16, "F32": torch.float32,
-           "F64": torch.float64, "I64": torch.int64, "I32": torch.int32, "U8": torch.uint8,
-           "BOOL": torch.bool}
-
-
-def _iter_tensors(stored: dict[str, StoredTensor], names: set[str]
-                  ) -> Iterator[tuple[str, torch.Tensor]]:
-    by_file: dict[Path, list[str]] = {}
-    for n in sorted(names):
-        by_file.setdefault(stored[n].file, []).append(n)
-    for f, ns in by_file.items():
-        with safe_open(str(f), framework="pt") as fh:
-            for n in ns:
-                yield n, fh.get_tensor(stored[n].key)
-
-
-def _target_dtype(name: str, stored: torch.dtype, backbone: torch.dtype,
-                  head: torch.dtype | None) -> torch.dtype:
-    want = backbone if name.startswith(BACKBONE) else (head or stored)
-    if stored == want or not stored.is_floating_point:
-        return stored
-    if torch.finfo(want).bits > torch.finfo(stored).bits:
-        return want  # widening is exact
-    raise CheckpointLayoutError(f"{name}: stored as {stored}, the model wants {want}: a lossy "
-                                "cast; load with a dtype at least as wide as the file's")
-
-
-def _load_module(module: nn.Module, prefix: str, stored: dict[str, StoredTensor],
-                 names: set[str], report: LoadReport, backbone_dtype: torch.dtype,
-                 head_dtype: torch.dtype | None, device: torch.device) -> None:
-    """Assign the file's tensors as `module`'s parameters (strict), checking each bitwise."""
-    state: dict[str, torch.Tensor] = {}
-    for name, t in _iter_tensors(stored, names):
-        want = _target_dtype(name, t.dtype, backbone_dtype, head_dtype)
-        v = t.to(device=device, dtype=want)
-        if want != t.dtype:
-            report.widened += 1
-            if not torch.equal(v.to(t.dtype).cpu(), t):
-                raise CheckpointLayoutError(f"{name}: widening {t.dtype} -> {want} changed it")
-        state[name.removeprefix(prefix)] = v
-        report.loaded.append(name)
-        report.stored_dtypes[name] = str(t.dtype).removeprefix("torch.")
-    result = module.load_state_dict(state, strict=False, assign=True)
-    missing = [k for k in result.missing_keys if f"{prefix}{k}" != LM_HEAD]  # tied after
-    if missing or result.unexpected_keys:  # checked before; a bug if reached
-        raise CheckpointLayoutError(f"{prefix}: missing {missing[:8]}, unexpected "
-                                    f"{result.unexpected_keys[:8]}")
-
-
-def _check_layout(expected: dict[str, tuple[int, ...]], stored: dict[str, StoredTensor],
-                  path: Path, ours_optional: tuple[str, ...]) -> set[str]:
-    """The names to load; raises for any missing, extra or mis-shaped key."""
-    unexpected = sorted(set(stored) - set(expected) - set(IGNORED))
-    if unexpected:
-        raise CheckpointLayoutError(
-            f"{path}: {len(unexpected)} tensor(s) the model does not have, e.g. "
-            f"{unexpected[:6]}; is this a GR00T N1.7 checkpoint of this config.json?")
-    missing = sorted(k for k in set(expected) - set(stored)
-                     if k not in IGNORED and not k.startswith(ours_optional))
-    if missing:
-        raise CheckpointLayoutError(f"{path}: {len(missing)} tensor(s) missing from the file, "
-                                    f"e.g. {missing[:6]}")
-    for name in sorted(set(stored) & set(expected)):
-        if stored[name].shape != expected[name]:
-            raise CheckpointLayoutError(f"{name}: the file has shape {stored[name].shape}, "
-                                        f"config.json gives {expected[name]}")
-    return {k for k in stored if k in expected and k != LM_HEAD}
+def _dtype_for(backbone: torch.dtype, head: torch.dtype | None):
+    return lambda name: backbone if name.startswith(BACKBONE) else head
 
 
 @dataclass
@@ -319,7 +207,7 @@ def plan_load(path: str | Path, variant: str | None = None, *, tag: str = DEFAUL
     expected.update(ours)
     stored = {k: v for k, v in read_headers(path).items()
               if not (inference_only and k.startswith(AUX_PREFIX))}
-    names = _check_layout(expected, stored, path, (TACTILE, AUX_PREFIX))
+    names = check_layout(expected, stored, path, IGNORED, (TACTILE, AUX_PREFIX), "GR00T N1.7")
     return LoadPlan(assets, cfg, stored, qwen, head, expected, names,
                     sorted(k for k in ours if k not in stored), bdtype)
 
@@ -344,26 +232,27 @@ def load_gr00t(path: str | Path, variant: str | None = None, *, tag: str = DEFAU
         head_dtype = bdtype if inference_only else torch.float32
     report = LoadReport(file_bytes=sum(f.stat().st_size for f in weight_files(path)))
     report.ignored = {k: v for k, v in IGNORED.items() if k in stored}
-    _load_module(qwen, BACKBONE, stored, {n for n in names if n.startswith(BACKBONE)}, report,
-                 bdtype, head_dtype, device)
+    dtype_of = _dtype_for(bdtype, head_dtype)
+    assign_module(qwen, BACKBONE, stored, {n for n in names if n.startswith(BACKBONE)}, report,
+                  dtype_of, device, filled_later=(LM_HEAD,))
     if LM_HEAD in stored:  # optional; when present it must be the tied embedding
-        (lm,) = [t for _, t in _iter_tensors(stored, {LM_HEAD})]
+        lm = read_tensor(stored, LM_HEAD)
         embed = language_model_embed(qwen)
         if not torch.equal(lm.to(embed.dtype).cpu(), embed.detach().cpu()):
             raise CheckpointLayoutError(f"{LM_HEAD}: differs from {EMBED}; the release ties them")
     qwen.lm_head.weight = qwen.model.language_model.embed_tokens.weight
     rebuild_rope(qwen, device)
-    _load_module(head, HEAD, stored, {n for n in names if n.startswith(HEAD)}, report, bdtype,
-                 head_dtype, device)
-    _no_meta(qwen, "backbone")
-    _no_meta(head, "action_head")
+    assign_module(head, HEAD, stored, {n for n in names if n.startswith(HEAD)}, report,
+                  dtype_of, device)
+    no_meta(qwen, "backbone")
+    no_meta(head, "action_head")
     policy = UniVLaTPolicy(cfg, inference_only,
                            backbone=Qwen3VLBackbone(cfg.backbone, qwen, assets.processor),
                            action_head=head)
     policy.to(device)  # the tactile pathway and the predictors, built on the CPU
     ours_stored = {n for n in names if n.startswith((TACTILE, AUX_PREFIX))}
     if ours_stored:
-        state = {n: t for n, t in _iter_tensors(stored, ours_stored)}
+        state = dict(iter_tensors(stored, ours_stored))
         policy.load_state_dict(state, strict=False)
         report.loaded += sorted(state)
     report.new = list(plan.new)
@@ -377,12 +266,6 @@ def load_gr00t(path: str | Path, variant: str | None = None, *, tag: str = DEFAU
 
 def language_model_embed(qwen: nn.Module) -> torch.Tensor:
     return qwen.model.language_model.embed_tokens.weight
-
-
-def _no_meta(module: nn.Module, what: str) -> None:
-    left = [n for n, t in [*module.named_parameters(), *module.named_buffers()] if t.is_meta]
-    if left:
-        raise CheckpointLayoutError(f"{what}: {len(left)} tensor(s) never filled, e.g. {left[:4]}")
 
 
 class _MetaBackbone(nn.Module):
@@ -433,34 +316,3 @@ def save_gr00t(out: str | Path, policy: UniVLaTPolicy, normalizer: Normalizer | 
                                             assets.groups("action"))}
     (out / STATISTICS).write_text(json.dumps(statistics))
     (out / EMBODIMENT_IDS).write_text(json.dumps(assets.embodiment_ids, indent=2))
-
-
-def write_weights(out: Path, tensors: dict[str, torch.Tensor], shard_bytes: int = SHARD_BYTES
-                  ) -> list[Path]:
-    """safetensors shards of at most `shard_bytes`, named as transformers names them, with the
-    weight-map index when there are several; returns the files."""
-    from safetensors.torch import save_file
-
-    names = sorted(tensors)
-    shards, cur, size = [], [], 0
-    for n in names:
-        b = tensors[n].numel() * tensors[n].element_size()
-        if cur and size + b > shard_bytes:
-            shards.append(cur)
-            cur, size = [], 0
-        cur.append(n)
-        size += b
-    shards.append(cur)
-    weight_map, files = {}, []
-    for i, part in enumerate(shards):
-        fname = (f"model-{i + 1:05d}-of-{len(shards):05d}.safetensors" if len(shards) > 1
-                 else "model.safetensors")
-        save_file({n: tensors[n].contiguous() for n in part}, str(out / fname),
-                  metadata={"format": "pt"})
-        weight_map.update(dict.fromkeys(part, fname))
-        files.append(out / fname)
-    if len(shards) > 1:
-        total = sum(t.numel() * t.element_size() for t in tensors.values())
-        (out / INDEX).write_text(json.dumps({"metadata": {"total_size": total},
-                                             "weight_map": weight_map}, indent=2))
-    return files

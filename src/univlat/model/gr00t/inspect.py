@@ -17,6 +17,7 @@ from univlat.model.gr00t.checkpoint import (
     read_headers,
 )
 from univlat.model.gr00t.release import DEFAULT_TAG, read_release_config
+from univlat.model.release_io import module_of, parameters_by_module
 
 #: module groups parameter counts are reported by (longest prefix wins)
 MODULES = {
@@ -35,25 +36,13 @@ MODULES = {
 }
 
 
-def _module(name: str) -> str:
-    best = max((p for p in MODULES if name.startswith(p)), key=len, default=None)
-    return MODULES[best] if best else "other"
-
-
 def inspect_checkpoint(path: str | Path, variant: str | None = None, tag: str = DEFAULT_TAG
                        ) -> dict[str, Any]:
     path = Path(path)
     cfg = read_release_config(path)
     own = cfg.get(UNIVLAT_SECTION)
     stored = read_headers(path)
-    params: Counter[str] = Counter()
-    dtypes: Counter[str] = Counter()
-    for name, t in stored.items():
-        n = 1
-        for d in t.shape:
-            n *= d
-        params[_module(name)] += n
-        dtypes[str(t.dtype).removeprefix("torch.")] += 1
+    params, dtypes = parameters_by_module(stored, MODULES)
     dit = cfg.get("diffusion_model_cfg") or {}
     vl = cfg.get("vl_self_attention_cfg") or {}
     out: dict[str, Any] = {
@@ -72,8 +61,8 @@ def inspect_checkpoint(path: str | Path, variant: str | None = None, tag: str = 
                  "max_action_dim": cfg.get("max_action_dim"),
                  "embodiment_rows": cfg.get("max_num_embodiments"),
                  "inference_steps": cfg.get("num_inference_timesteps")},
-        "dtypes": dict(dtypes), "tensors": len(stored),
-        "parameters": dict(sorted(params.items())), "parameters_total": sum(params.values()),
+        "dtypes": dtypes, "tensors": len(stored),
+        "parameters": params, "parameters_total": sum(params.values()),
         "file_bytes": sum(f.stat().st_size for f in {t.file for t in stored.values()}),
     }
     load: dict[str, Any] = {"variant": variant or (own["variant"] if own else "no_tactile"),
@@ -87,7 +76,7 @@ def inspect_checkpoint(path: str | Path, variant: str | None = None, tag: str = 
         out["embodiments"] = dict(sorted(a.embodiment_ids.items(), key=lambda kv: kv[1]))
         out["statistics_tags"] = sorted(a.statistics)
         out["model_dir"] = str(a.model_dir)
-        new = Counter(_module(k) for k in plan.new)
+        new = Counter(module_of(k, MODULES) for k in plan.new)
         load.update(ok=True, embodiment_id=a.embodiment_id, loaded=len(plan.names),
                     ignored={k: v for k, v in IGNORED.items() if k in plan.stored},
                     new=dict(new), state_dim=plan.cfg.state_dim,

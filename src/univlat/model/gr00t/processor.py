@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from univlat.model.gr00t.images import ImageSettings, PatchSpec, patchify, transform_image
+from univlat.model.hub import resolve_companion
 
 log = logging.getLogger(__name__)
 PROCESSOR_CONFIG, STATISTICS, EMBODIMENT_IDS = ("processor_config.json", "statistics.json",
@@ -55,44 +56,11 @@ def formalize_language(text: str) -> str:
     return _NOT_WORD_OR_SPACE.sub("", text.lower())
 
 
-class ModelNotFoundError(FileNotFoundError):
-    """`model_name` is neither a local directory nor in the local Hugging Face cache."""
-
-
 def resolve_model_dir(model_name: str, checkpoint_dir: str | Path | None = None,
                       download: bool = True) -> Path:
-    """A Qwen3-VL `model_name` -> a local directory: a path (relative to the checkpoint
-    first), else a hub id from the local Hugging Face cache, fetched when a network is there
-    (only config, tokenizer and processor files: the weights are in the GR00T checkpoint)."""
-    for base in ([Path(checkpoint_dir)] if checkpoint_dir else []) + [Path.cwd()]:
-        cand = Path(model_name) if Path(model_name).is_absolute() else base / model_name
-        if (cand / "config.json").is_file():
-            return cand
-    if Path(model_name).exists():
-        raise ModelNotFoundError(f"model_name {model_name!r}: {model_name}/config.json missing")
-    try:
-        from huggingface_hub import snapshot_download
-    except ImportError as err:
-        raise ModelNotFoundError(f"model_name {model_name!r}: not a local directory, and "
-                                 "huggingface_hub is not installed") from err
-    patterns = ["*.json", "*.jinja", "*.txt", "*.model", "tokenizer*"]
-    try:
-        return Path(snapshot_download(model_name, allow_patterns=patterns, local_files_only=True))
-    except Exception:
-        if not download:
-            raise ModelNotFoundError(_missing_model_message(model_name)) from None
-    try:
-        return Path(snapshot_download(model_name, allow_patterns=patterns))
-    except Exception as err:
-        raise ModelNotFoundError(_missing_model_message(model_name) + f" ({err})") from err
-
-
-def _missing_model_message(model_name: str) -> str:
-    return (f"model_name {model_name!r}: not a local directory and not in the local Hugging Face "
-            f"cache, and it could not be downloaded. Download it where a network is "
-            f"(huggingface_hub's CLI: `hf download {model_name} --exclude '*.safetensors'`; "
-            "gated models need their licence accepted on the hub first), or point the "
-            "checkpoint's model_name at a local copy")
+    """A Qwen3-VL `model_name` -> a local directory (config, tokenizer and processor files:
+    the weights are in the GR00T checkpoint)."""
+    return resolve_companion(model_name, "model_name", "config.json", checkpoint_dir, download)
 
 
 def load_tokenizer(model_dir: Path):

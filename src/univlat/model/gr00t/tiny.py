@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import copy
 import json
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +39,7 @@ from univlat.model.gr00t.processor import (
     STATISTICS,
 )
 from univlat.model.gr00t.release import DEFAULT_TAG, RELEASED_CONFIG
+from univlat.model.release_io import building_dir, seeded_weights, write_weights
 
 TINY_MODEL_DIR = "tiny-qwen3-vl"
 SPECIAL_TOKENS = ("<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>",
@@ -191,16 +191,9 @@ def tiny_weights(release: dict[str, Any], qwen_dir: Path, seed: int = 0
     shapes = {f"backbone.model.{k}": tuple(v.shape) for k, v in qwen.state_dict().items()}
     shapes.update({f"action_head.{k}": tuple(v.shape) for k, v in head.state_dict().items()})
     tied = "backbone.model.lm_head.weight"
-    g = torch.Generator().manual_seed(seed)
-    out = {}
-    for name in sorted(shapes):
-        if name == tied:
-            continue
-        t = torch.randn(shapes[name], generator=g) * 0.02
-        if name.endswith("weight") and len(shapes[name]) == 1 and ("norm" in name
-                                                                   or "vlln" in name):
-            t = 1.0 + 5.0 * t
-        out[name] = t
+    shapes.pop(tied)
+    out = seeded_weights(shapes, seed, lambda name, shape: name.endswith("weight") and len(
+        shape) == 1 and ("norm" in name or "vlln" in name))
     out[tied] = out["backbone.model.model.language_model.embed_tokens.weight"]
     return out
 
@@ -208,20 +201,11 @@ def tiny_weights(release: dict[str, Any], qwen_dir: Path, seed: int = 0
 def make_tiny_gr00t(out: str | Path, seed: int = 0, shards: int = 2,
                     dtype: torch.dtype = torch.bfloat16, tied_lm_head: bool = True) -> Path:
     """Write the tiny checkpoint (see the module docstring); returns its directory."""
-    out = Path(out)
-    if out.exists():
-        raise FileExistsError(f"{out}: already exists; refusing to overwrite")
-    tmp = out.parent / f".tmp-{out.name}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    try:
+    with building_dir(Path(out)) as tmp:
         qwen_dir = write_tiny_qwen3vl(tmp / TINY_MODEL_DIR)
         state = tiny_weights(TINY_RELEASE, qwen_dir, seed)
         if not tied_lm_head:
             state.pop("backbone.model.lm_head.weight", None)
-        from univlat.model.gr00t.checkpoint import write_weights
-
         cast = {k: v.to(dtype) for k, v in state.items()}
         total = sum(t.numel() * t.element_size() for t in cast.values())
         largest = max(t.numel() * t.element_size() for t in cast.values())
@@ -235,11 +219,7 @@ def make_tiny_gr00t(out: str | Path, seed: int = 0, shards: int = 2,
             "state": _groups_stats(SONIC_STATE_GROUPS, rng),
             "action": _groups_stats(SONIC_ACTION_GROUPS, rng)}}, indent=2))
         (tmp / EMBODIMENT_IDS).write_text(json.dumps(BUILTIN_EMBODIMENT_IDS, indent=2))
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+    return Path(out)
 
 
 def weights_checksum(state: dict[str, torch.Tensor]) -> str:
