@@ -118,18 +118,65 @@ def test_gr00t_preset_matches_released_key_names_and_shapes():
     assert sum(k.startswith("action_head.model.transformer_blocks.") for k in head) == 32 * 14
 
 
-def test_pi05_preset_runs_temporal_block_at_native_width():
-    cfg = make_config("pi05", "univlat", **{"backbone.kind": "toy",
-                                             "backbone.toy_image_dim": 2048})
+#: lerobot/pi05_base's keys and shapes (as the file names them), a sample of each module
+PI05_SHAPES = {
+    "paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings."
+    "patch_embedding.weight": (1152, 3, 14, 14),
+    "paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings."
+    "position_embedding.weight": (256, 1152),
+    "paligemma_with_expert.paligemma.model.vision_tower.vision_model.encoder.layers.26."
+    "mlp.fc1.weight": (4304, 1152),
+    "paligemma_with_expert.paligemma.model.vision_tower.vision_model.post_layernorm.bias":
+        (1152,),
+    "paligemma_with_expert.paligemma.model.multi_modal_projector.linear.weight": (2048, 1152),
+    "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight": (257152, 2048),
+    "paligemma_with_expert.paligemma.model.language_model.layers.17.self_attn.k_proj.weight":
+        (256, 2048),
+    "paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.gate_proj.weight":
+        (16384, 2048),
+    "paligemma_with_expert.paligemma.model.language_model.norm.weight": (2048,),
+    "paligemma_with_expert.gemma_expert.model.layers.17.self_attn.q_proj.weight": (2048, 1024),
+    "paligemma_with_expert.gemma_expert.model.layers.0.self_attn.o_proj.weight": (1024, 2048),
+    "paligemma_with_expert.gemma_expert.model.layers.3.mlp.down_proj.weight": (1024, 4096),
+    "paligemma_with_expert.gemma_expert.model.layers.5.input_layernorm.dense.weight":
+        (3072, 1024),
+    "paligemma_with_expert.gemma_expert.model.norm.dense.bias": (3072,),
+    "action_in_proj.weight": (1024, 32),
+    "action_out_proj.weight": (32, 1024),
+    "time_mlp_in.weight": (1024, 1024),
+    "time_mlp_out.bias": (1024,),
+}
+
+
+def test_pi05_preset_matches_released_key_names_and_shapes():
+    pytest.importorskip("transformers")
+    from univlat.model.pi05.checkpoint import file_name
+    from univlat.model.pi05.paligemma import PaliGemmaBackbone, build_paligemma, vision_prefix
+    from univlat.model.pi05.policy import Pi05Policy
+
+    cfg = make_config("pi05", "univlat", **{"head.max_action_dim": 32, "action_dim": 32,
+                                             "state_dim": 32})
     with torch.device("meta"):
-        model = UniVLaTPolicy(cfg)
-    sd = {k: tuple(v.shape) for k, v in model.state_dict().items()}
-    assert "tactile.temporal.proj_in.weight" not in sd  # 1024 throughout, no projection
-    assert sd["tactile.spatial.region_mlps.0.2.weight"] == (1024, 512)
-    assert sd["tactile.temporal.layers.0.ff.net.0.proj.weight"] == (2048, 1024)
-    assert sd["tactile_aux.predictors.heads.tactile.2.weight"] == (4 * 1024, 512)
-    assert sd["tactile_aux.predictors.heads.visual.2.weight"] == (4 * 2048, 512)
-    assert cfg.head.num_inference_steps == 10
+        vlm = build_paligemma(cfg.pi05)
+        model = Pi05Policy(cfg, PaliGemmaBackbone(cfg.backbone, cfg.pi05, vlm))
+    vision = vision_prefix(vlm)
+    shapes = {file_name(k, vision): tuple(v.shape) for k, v in model.state_dict().items()}
+    for key, shape in PI05_SHAPES.items():
+        assert shapes.get(key) == shape, (key, shapes.get(key))
+    released = [k for k in shapes if not k.startswith(("tactile.", "tactile_aux."))]
+    # openpi's file has 812 too: one name of the tied embedding / LM head pair (here both),
+    # plus the expert's unused LM head (not built here)
+    assert len(released) == 812, len(released)
+    assert "paligemma_with_expert.gemma_expert.lm_head.weight" not in shapes
+    # the paper's pi0.5 adaptation: the expert's native 1024 throughout
+    assert "tactile.temporal.proj_in.weight" not in shapes  # no projection at 1024
+    assert shapes["tactile.spatial.region_mlps.0.2.weight"] == (1024, 512)
+    assert shapes["tactile.temporal.layers.0.ff.net.0.proj.weight"] == (2048, 1024)
+    assert shapes["tactile.state_encoder.2.weight"] == (1024, 1024)
+    assert shapes["tactile_aux.predictors.heads.tactile.2.weight"] == (4 * 1024, 512)
+    assert shapes["tactile_aux.predictors.heads.proprio.2.weight"] == (4 * 1024, 512)
+    assert shapes["tactile_aux.predictors.heads.visual.2.weight"] == (4 * 2048, 512)
+    assert cfg.head.num_inference_steps == 10 and cfg.optim.lr == 5e-5
 
 
 def test_cross_attention_kv_cache_gives_the_same_velocity(policy):

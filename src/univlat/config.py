@@ -128,6 +128,56 @@ class ActionHeadConfig:
 
 
 @dataclass
+class GemmaShape:
+    """One Gemma transformer's widths (openpi's `gemma.get_config` variants)."""
+
+    width: int = 2048
+    depth: int = 18
+    mlp_dim: int = 16_384
+    num_heads: int = 8
+    num_kv_heads: int = 1
+    head_dim: int = 256
+
+
+@dataclass
+class SiglipShape:
+    """The SigLIP vision tower's widths (So400m/14 at 224 px in every released pi0.5)."""
+
+    hidden_size: int = 1152
+    num_layers: int = 27
+    num_heads: int = 16
+    intermediate_size: int = 4304
+    patch_size: int = 14
+    image_size: int = 224
+
+
+@dataclass
+class Pi05Config:
+    """pi0.5 (`head.kind = "pi05_expert"`): a PaliGemma prefix (SigLIP + Gemma 2B) and a Gemma
+    action expert with adaptive RMSNorm, attending jointly in every layer. Horizon, action width
+    and integration steps are `head.action_horizon`, `head.max_action_dim`,
+    `head.num_inference_steps`."""
+
+    vlm: GemmaShape = field(default_factory=GemmaShape)
+    expert: GemmaShape = field(default_factory=lambda: GemmaShape(width=1024, mlp_dim=4096))
+    vision: SiglipShape = field(default_factory=SiglipShape)
+    vocab_size: int = 257_152
+    rope_theta: float = 10_000.0
+    rms_norm_eps: float = 1e-6
+    max_token_len: int = 200  # prompt tokens, padded on the right
+    discrete_state_input: bool = True  # the state as 256-bin text in the prompt
+    empty_cameras: int = 0  # image slots beyond the views, filled with -1 and masked
+    tokenizer: str = "google/paligemma-3b-pt-224"  # a local directory or a hub id
+    # flow matching (t = 1 is noise): t ~ Beta(alpha, beta) * scale + offset in training
+    time_beta_alpha: float = 1.5
+    time_beta_beta: float = 1.0
+    time_scale: float = 0.999
+    time_offset: float = 0.001
+    min_period: float = 4e-3  # sinusoidal time embedding
+    max_period: float = 4.0
+
+
+@dataclass
 class PredictionConfig:
     """Tactile-anchored prediction of future latents (training only)."""
 
@@ -207,6 +257,13 @@ class PolicyConfig:
     prediction: PredictionConfig = field(default_factory=PredictionConfig)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    pi05: Pi05Config = field(default_factory=Pi05Config)
+
+    @property
+    def token_width(self) -> int:
+        """Width of the trunk's tokens, where the tactile tokens join: the DiT's, or pi0.5's
+        action expert's."""
+        return self.pi05.expert.width if self.head.kind == "pi05_expert" else self.head.width
 
     def validate(self) -> PolicyConfig:
         _expect("preset", self.preset, PRESETS)
@@ -214,12 +271,18 @@ class PolicyConfig:
         _expect("prediction.context", self.prediction.context,
                 ("post_dit", "pre_dit", "multimodal_input"))
         _expect("prediction.targets", self.prediction.targets, ("absolute", "delta"))
-        _expect("backbone.kind", self.backbone.kind, ("embedded", "toy", "scratch", "qwen3vl"))
+        _expect("backbone.kind", self.backbone.kind,
+                ("embedded", "toy", "scratch", "qwen3vl", "paligemma"))
         _expect("backbone.dtype", self.backbone.dtype, ("auto", "bfloat16", "float32"))
-        _expect("head.kind", self.head.kind, ("dit_flow", "unet_ddpm"))
+        _expect("head.kind", self.head.kind, ("dit_flow", "unet_ddpm", "pi05_expert"))
         _expect("optim.schedule", self.optim.schedule, ("cosine", "constant"))
         if self.head.kind == "unet_ddpm" or self.variant == "diffusion_policy":
             self._validate_diffusion_policy()
+        elif (self.head.kind == "pi05_expert") != (self.backbone.kind == "paligemma"):
+            raise ConfigError(f"head.kind={self.head.kind!r} with backbone.kind="
+                              f"{self.backbone.kind!r}: pi0.5's action expert attends jointly "
+                              "with the PaliGemma prefix; the two come together "
+                              "(head.kind='pi05_expert', backbone.kind='paligemma')")
         elif self.backbone.kind == "qwen3vl" and not self.backbone.model_name:
             raise ConfigError("backbone.kind='qwen3vl' needs backbone.model_name (a local "
                               "Qwen3-VL directory or hub id, e.g. the GR00T checkpoint's "
@@ -229,13 +292,15 @@ class PolicyConfig:
                 f"variant {self.variant!r}: backbone.kind='scratch' gives no VL tokens for the "
                 "DiT head; it belongs to the diffusion_policy variant (head.kind='unet_ddpm')")
         t, h = self.tactile, self.head
+        if h.kind == "pi05_expert":
+            self._validate_pi05()
         if len(t.region_names) != len(t.region_dims):
             raise ConfigError(
                 f"tactile.region_names has {len(t.region_names)} entries but tactile.region_dims "
                 f"has {len(t.region_dims)}; expected one dimension per region"
             )
         for key, value, div in (
-            ("tactile.num_heads", t.num_heads, h.width),
+            ("tactile.num_heads", t.num_heads, self.token_width),
             ("tactile.temporal_heads", t.temporal_heads, t.temporal_dim),
         ):
             if div % value:
@@ -247,7 +312,7 @@ class PolicyConfig:
             raise ConfigError(
                 f"action_dim={self.action_dim} exceeds head.max_action_dim={h.max_action_dim}"
             )
-        if h.alternate_vl_attention and h.num_layers < 3:
+        if h.kind == "dit_flow" and h.alternate_vl_attention and h.num_layers < 3:
             raise ConfigError(
                 f"head.num_layers={h.num_layers} with head.alternate_vl_attention=true: the "
                 "image tokens are first attended by block 2, so at least 3 layers are needed"
@@ -275,6 +340,27 @@ class PolicyConfig:
                 f"prediction.ema_decay must be in (0, 1), got {self.prediction.ema_decay}"
             )
         return self
+
+    def _validate_pi05(self) -> None:
+        p = self.pi05
+        for name, g in (("pi05.vlm", p.vlm), ("pi05.expert", p.expert)):
+            if g.num_heads % g.num_kv_heads:
+                raise ConfigError(f"{name}.num_kv_heads={g.num_kv_heads} must divide "
+                                  f"{name}.num_heads={g.num_heads}")
+        for key in ("num_heads", "num_kv_heads", "head_dim", "depth"):
+            a, b = getattr(p.vlm, key), getattr(p.expert, key)
+            if a != b:
+                raise ConfigError(f"pi05.expert.{key}={b} must equal pi05.vlm.{key}={a}: the "
+                                  "expert and the VLM share one attention in every layer")
+        if p.vision.image_size % p.vision.patch_size:
+            raise ConfigError(f"pi05.vision.image_size={p.vision.image_size} must be a multiple "
+                              f"of pi05.vision.patch_size={p.vision.patch_size}")
+        if p.max_token_len < 8:
+            raise ConfigError(f"pi05.max_token_len must be >= 8, got {p.max_token_len}")
+        if self.prediction.context == "multimodal_input" and self.prediction.modalities and \
+                not self.use_tactile:
+            raise ConfigError("pi0.5 has no state token without the tactile pathway: the "
+                              "multimodal_input context needs use_tactile=True")
 
     def _validate_diffusion_policy(self) -> None:
         """The from-scratch baseline is one combination: its own encoder, the U-Net, no aux."""
@@ -359,17 +445,19 @@ def _preset(name: str) -> PolicyConfig:
     if name == "gr00t":
         return PolicyConfig(preset="gr00t")
     if name == "pi05":
+        # pi0.5 itself (PaliGemma prefix + Gemma 300M expert); the tactile pathway at the
+        # expert's native 1024 (regional MLP d_r -> 512 -> 1024, temporal block at 1024 with a
+        # 1024 -> 2048 -> 1024 feed-forward); the paper's pi0.5 recipe, with openpi's AdamW betas
         return PolicyConfig(
             preset="pi05",
             tactile=TactileConfig(temporal_dim=1024, temporal_heads=8, temporal_ff_dim=2048),
-            head=ActionHeadConfig(
-                input_embedding_dim=1024, hidden_size=1024, num_layers=18, num_heads=16,
-                head_dim=64, output_dim=1024, vl_self_attention_layers=0,
-                alternate_vl_attention=False, num_inference_steps=10, max_state_dim=64,
-                max_action_dim=64, num_embodiments=1, embodiment_id=0, state_dropout_prob=0.0,
-            ),
+            head=ActionHeadConfig(kind="pi05_expert", num_inference_steps=10, max_state_dim=64,
+                                  max_action_dim=64, num_embodiments=1, embodiment_id=0,
+                                  state_dropout_prob=0.0),
+            backbone=BackboneConfig(kind="paligemma", image_size=224),
             optim=OptimConfig(lr=5e-5, schedule="constant", warmup_steps=1000,
-                              weight_decay=1e-10),
+                              weight_decay=1e-10, betas=(0.9, 0.95),
+                              decay_norms_and_biases=True),
         )
     if name == "tiny":
         return PolicyConfig(
@@ -403,11 +491,14 @@ def apply_variant(cfg: PolicyConfig, variant: str) -> PolicyConfig:
                               backbone=dataclasses.replace(cfg.backbone))
     p, paper = cfg.prediction, PredictionConfig()
     cfg.use_tactile = variant != "no_tactile"
-    cfg.head.kind = "unet_ddpm" if variant == "diffusion_policy" else "dit_flow"
+    pi05 = cfg.preset == "pi05"
+    cfg.head.kind = ("unet_ddpm" if variant == "diffusion_policy"
+                     else "pi05_expert" if pi05 else "dit_flow")
     if variant in VARIANT_BACKBONES:
         cfg.backbone.kind = VARIANT_BACKBONES[variant]
     elif cfg.backbone.kind in VARIANT_BACKBONES.values():
-        cfg.backbone.kind = BackboneConfig.kind  # a pinned encoder does not carry over
+        # a pinned encoder does not carry over
+        cfg.backbone.kind = "paligemma" if pi05 else BackboneConfig.kind
     if variant in ("no_tactile", "tactile_no_pred", "diffusion_policy"):
         p.lambda_tactile = p.lambda_proprio = p.lambda_visual = 0.0
     elif variant == "tactile_pred":
@@ -431,7 +522,11 @@ def backbone_kind_for(variant: str, default: str) -> str:
 
 def make_config(preset: str = "gr00t", variant: str = "univlat", **overrides: Any) -> PolicyConfig:
     """A preset with a variant applied; `overrides` set dotted fields, e.g. `head.num_layers=2`."""
-    cfg = apply_variant(_preset(preset), variant)
+    return with_overrides(apply_variant(_preset(preset), variant), overrides)
+
+
+def with_overrides(cfg: PolicyConfig, overrides: dict[str, Any]) -> PolicyConfig:
+    """`cfg` with dotted fields set (`head.num_layers=2`, or `head__num_layers`), validated."""
     data = cfg.to_dict()
     for dotted, value in overrides.items():
         node = data

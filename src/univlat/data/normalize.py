@@ -10,7 +10,9 @@ import numpy as np
 
 from univlat.data.episodes import Episode
 
-MODES = ("min_max", "mean_std", "identity", "quantile")  # quantile: GR00T's q01/q99 + clip
+# quantile: GR00T's q01/q99 + clip; quantile_unclipped: pi0.5's (LeRobot's QUANTILES), no clip
+MODES = ("min_max", "mean_std", "identity", "quantile", "quantile_unclipped")
+_QUANTILE_EPS = 1e-8  # LeRobot's denominator where q99 == q01
 DEFAULT_MODES = {"state": "min_max", "action": "min_max", "tactile": "identity"}
 _EPS = 1e-6  # ranges below this count as constant channels
 
@@ -65,7 +67,17 @@ class Normalizer:
         const = np.isclose(hi, lo) if mode == "quantile" else rng < _EPS  # as GR00T decides
         return offset, np.where(const, 1.0, scale), const
 
+    def _quantile_range(self, key: str) -> tuple[np.ndarray, np.ndarray]:
+        a = self._arrays[key]
+        d = a["q99"] - a["q01"]
+        return a["q01"], np.where(d == 0, _QUANTILE_EPS, d)
+
     def normalize(self, key: str, x: np.ndarray) -> np.ndarray:
+        if self.modes.get(key) == "quantile_unclipped":  # 2 (x - q01) / (q99 - q01) - 1
+            lo, d = self._quantile_range(key)
+            self._check(key, x, lo)
+            return (2.0 * (x - lo) / d - 1.0).astype(x.dtype if x.dtype.kind == "f"
+                                                      else np.float32)
         aff = self._affine(key)
         if aff is None:
             return x
@@ -77,6 +89,11 @@ class Normalizer:
         return np.where(const, 0.0, y).astype(x.dtype if x.dtype.kind == "f" else np.float32)
 
     def unnormalize(self, key: str, y: np.ndarray) -> np.ndarray:
+        if self.modes.get(key) == "quantile_unclipped":
+            lo, d = self._quantile_range(key)
+            self._check(key, y, lo)
+            return ((y + 1.0) * d / 2.0 + lo).astype(y.dtype if y.dtype.kind == "f"
+                                                      else np.float32)
         aff = self._affine(key)
         if aff is None:
             return y

@@ -60,15 +60,28 @@ def write_atomically(final: Path, fill) -> Path:
     return final
 
 
-def is_gr00t_dir(path: str | Path) -> bool:
-    """A GR00T N1.7 checkpoint directory (released, or a univlat fine-tune of one)?"""
+def release_kind(path: str | Path) -> str | None:
+    """'gr00t' for a GR00T N1.7 directory, 'pi05' for a pi0.5 one (LeRobot's or openpi's
+    layout), released or a univlat fine-tune of one; None for univlat's own format."""
     f = Path(path) / CONFIG
     if not f.is_file():
-        return False
+        return None
     try:
-        return json.loads(f.read_text()).get("model_type") == "Gr00tN1d7"
-    except (json.JSONDecodeError, AttributeError):
-        return False
+        cfg = json.loads(f.read_text())
+    except json.JSONDecodeError:
+        return None
+    if not isinstance(cfg, dict):
+        return None
+    if cfg.get("model_type") == "Gr00tN1d7":
+        return "gr00t"
+    if cfg.get("type") == "pi05" or {"action_expert_variant", "action_horizon"} <= set(cfg):
+        return "pi05"
+    return None
+
+
+def is_gr00t_dir(path: str | Path) -> bool:
+    """A GR00T N1.7 checkpoint directory (released, or a univlat fine-tune of one)?"""
+    return release_kind(path) == "gr00t"
 
 
 def save_model_files(directory: Path, model: Policy, normalizer: Normalizer | None,
@@ -81,6 +94,11 @@ def save_model_files(directory: Path, model: Policy, normalizer: Normalizer | No
         save_gr00t(directory, model, normalizer, inference_only)
         if normalizer is not None:
             normalizer.save(directory / NORMALIZATION)
+        return
+    if getattr(model, "pi05_assets", None) is not None:
+        from univlat.model.pi05.checkpoint import save_pi05
+
+        save_pi05(directory, model, normalizer, inference_only)
         return
     model.cfg.save(directory / CONFIG)
     state = {k: v.detach().cpu().contiguous()
@@ -99,6 +117,11 @@ def load_policy(path: str | Path, inference_only: bool = True,
     (if the checkpoint has them) are skipped.
     """
     path = Path(path)
+    if release_kind(path) == "pi05":
+        from univlat.model.pi05.checkpoint import load_pi05
+
+        model, _, assets = load_pi05(path, inference_only=inference_only, device=device)
+        return model.eval(), assets.normalizer
     if is_gr00t_dir(path):
         from univlat.model.gr00t.checkpoint import load_gr00t
 
@@ -135,6 +158,15 @@ def read_weights(path: str | Path) -> dict[str, torch.Tensor]:
         except Exception as err:  # safetensors raises its own error types for corrupt files
             raise CheckpointError(f"{f}: cannot read ({err})") from err
     return state
+
+
+def read_policy_weights(model: Policy, path: str | Path) -> dict[str, torch.Tensor]:
+    """A checkpoint's tensors under `model`'s own names (a pi0.5 directory renames them)."""
+    if getattr(model, "pi05_assets", None) is not None:
+        from univlat.model.pi05.checkpoint import read_own_weights
+
+        return read_own_weights(path, model)
+    return read_weights(path)
 
 
 def load_state(model: Policy, state: dict[str, torch.Tensor], source: str) -> None:
