@@ -92,15 +92,12 @@ def _run_training(args: argparse.Namespace, cfg, dataset, normalizer, model) -> 
 
 
 def _train_on_base(args: argparse.Namespace, overrides: dict) -> int:
-    """`train --base PATH`: the variant's policy on a GR00T N1.7 checkpoint (the VLM frozen,
-    the head, encoders, decoders, VL layer norm and self-attention, tactile pathway and
-    predictors trained), on LeRobot datasets with skin."""
-    from univlat.data.lerobot import DatasetError, LeRobotDataset
-    from univlat.data.lerobot_source import DatasetKeys, check_dataset
-    from univlat.data.windows import WindowDataset
-    from univlat.model.gr00t.checkpoint import load_gr00t, read_assets
+    """`train --base PATH`: the variant's policy on a GR00T N1.7 or pi0.5 checkpoint (the VLM
+    frozen; the action head or expert, its encoders and decoders, the tactile pathway and the
+    predictors trained), on LeRobot datasets with skin, with the G1's interface (46-dim state,
+    40 x 64 motion tokens)."""
     from univlat.tactile.layout import load_layout
-    from univlat.train.inputs import layout_overrides, lerobot_training_inputs
+    from univlat.train.base import prepare_base_run
 
     if args.data == ["synthetic"]:
         raise ConfigError("--base: train on LeRobot datasets (--data DIR ...); the synthetic "
@@ -108,42 +105,11 @@ def _train_on_base(args: argparse.Namespace, overrides: dict) -> int:
     if args.init_head:
         raise ConfigError("--base loads the whole checkpoint; --init-head is for the stand-in "
                           "backbone")
-    layout = load_layout(args.layout)
-    overrides = {k: v for k, v in overrides.items() if k != "backbone.kind"}
-    overrides.update(layout_overrides(layout))
-    # the cameras the checkpoint's processor reads, by name and in its order (what the server
-    # will ask for); cheap checks before the weights load
-    views = read_assets(args.base, args.embodiment, processor=False).modality("video")
-    keys = DatasetKeys(views=tuple(views["modality_keys"]) if views.get("modality_keys")
-                       else None)
-    for path in args.data:
-        problems = check_dataset(LeRobotDataset(path), layout, keys)
-        if problems:
-            raise DatasetError("; ".join(problems))
-    import torch
-
-    torch.manual_seed(int(overrides.get("optim.seed", 42)))  # the new modules' initialisation
-    model, report, _ = load_gr00t(args.base, args.variant, tag=args.embodiment,
-                                  overrides=overrides, state_dim=46, action_dim=64,
-                                  device="cuda" if _cuda() else "cpu")
-    log = logging.getLogger("univlat")
-    log.info("base %s: %d tensors loaded, %d new (tactile pathway and predictors), %d ignored",
-             args.base, len(report.loaded), len(report.new), len(report.ignored))
-    cfg = model.cfg
     cache = False if args.no_visual_cache else (Path(args.cache_dir) if args.cache_dir else True)
-    episodes, normalizer = lerobot_training_inputs(
-        args.data, cfg, layout, model.backbone, deadband=args.deadband, cache_dir=cache,
-        progress=not args.quiet, keys=keys)
-    dataset = WindowDataset(episodes, history=cfg.tactile.history, horizon=cfg.prediction.horizon,
-                            chunk=cfg.head.action_horizon, normalizer=normalizer,
-                            state_dropout_prob=cfg.head.state_dropout_prob)
-    return _run_training(args, cfg, dataset, normalizer, model)
-
-
-def _cuda() -> bool:
-    import torch
-
-    return torch.cuda.is_available()
+    run = prepare_base_run(args.base, args.variant, args.data, load_layout(args.layout),
+                           overrides=overrides, embodiment=args.embodiment,
+                           deadband=args.deadband, cache_dir=cache, progress=not args.quiet)
+    return _run_training(args, run.model.cfg, run.dataset, run.normalizer, run.model)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -301,11 +267,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "or skip that optimiser step (counted in metrics)")
     t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     t.add_argument("--base", metavar="PATH", default=None,
-                   help="a released or fine-tuned GR00T N1.7 checkpoint directory: the policy "
-                   "is built on it whole (Qwen3-VL frozen) and saved in its layout")
+                   help="a released or fine-tuned GR00T N1.7 or pi0.5 checkpoint directory "
+                   "(LeRobot's or openpi's layout): the policy is built on it whole (its VLM "
+                   "frozen) and saved in its layout")
     t.add_argument("--embodiment", default="unitree_g1_sonic",
-                   help="the embodiment tag of --base whose projector row and statistics are "
-                   "used")
+                   help="GR00T: the embodiment tag of --base whose projector row and "
+                   "statistics are used")
     t.add_argument("--init-head", metavar="CKPT", default=None,
                    help="start the action head from a released GR00T checkpoint (safetensors "
                         "file or directory); build the policy with its widths (--preset gr00t)")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
+from pathlib import Path
 
 TASK_NAMES = ("backtap", "sweeping", "basket", "hugging", "cleanup")  # the simulated tasks
 
@@ -80,3 +81,17 @@ def add_scale_options(p: argparse.ArgumentParser) -> None:
                    help="optimiser steps (default: quick 3600, full 10000)")
     p.add_argument("--batch-size", type=bounded_int(1), default=None,
                    help="batch size (default: quick 16, full 32)")
+
+
+def checkpoint_dir(path: str, option: str = "--checkpoint") -> Path:
+    """A checkpoint directory, or a run directory's latest checkpoint."""
+    from univlat.config import ConfigError
+    from univlat.model.checkpoint_io import has_weights, latest_checkpoint
+
+    src = Path(path)
+    if has_weights(src):
+        return src
+    found = latest_checkpoint(src)
+    if found is None:
+        raise ConfigError(f"{option} {src}: neither a checkpoint nor a run directory with one")
+    return found

@@ -7,7 +7,6 @@ import json
 import logging
 import os
 import threading
-from pathlib import Path
 
 log = logging.getLogger("univlat")
 
@@ -25,27 +24,13 @@ def _require_serve_extra() -> None:
                           "'serve' extra (pip install -e '.[serve]')")
 
 
-def _checkpoint_dir(path: str) -> Path:
-    from univlat.config import ConfigError
-    from univlat.train.checkpoint import latest_checkpoint
-
-    src = Path(path)
-    from univlat.model.checkpoint_io import has_weights
-
-    if has_weights(src):
-        return src
-    found = latest_checkpoint(src)
-    if found is None:
-        raise ConfigError(f"--checkpoint {src}: neither a checkpoint nor a run directory with one")
-    return found
-
-
 def cmd_serve(args: argparse.Namespace) -> int:
     _require_serve_extra()
+    from univlat.cli_args import checkpoint_dir
     from univlat.serve.service import PolicyService
     from univlat.serve.websocket_server import WebsocketPolicyServer
 
-    ckpt = _checkpoint_dir(args.checkpoint)
+    ckpt = checkpoint_dir(args.checkpoint)
     service = PolicyService.from_checkpoint(ckpt, device=args.device,
                                             views=tuple(args.views) if args.views else None,
                                             seed=args.seed,

@@ -21,10 +21,13 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from univlat.sim.evaluate import EvalSettings, evaluate
+    from univlat.cli_args import checkpoint_dir
+    from univlat.sim.evaluate import BUILTIN, EvalSettings, evaluate
 
+    policy = args.policy if args.policy in BUILTIN else str(checkpoint_dir(args.policy,
+                                                                           "--policy"))
     out = Path(args.out or f"runs/eval/{args.task}/{Path(args.policy).name}")
-    summary = evaluate(args.policy, out, EvalSettings(
+    summary = evaluate(policy, out, EvalSettings(
         task=args.task, episodes=args.episodes, seed=args.seed, workers=args.workers,
         execute=args.execute, camera_size=args.camera_size, progress=not args.quiet))
     print(f"{args.task} / {args.policy}: success {summary['successes']}/{summary['episodes']} "

@@ -42,8 +42,9 @@ class PolicyService:
         self.predictor = predictor
         self.name = name
         self.gr00t = getattr(predictor.policy, "gr00t", None)  # a GR00T N1.7 checkpoint's assets
-        if views is None:
+        if views is None:  # a pretrained base names its cameras (and their order)
             keys = self.gr00t.modality("video").get("modality_keys") if self.gr00t else None
+            keys = keys or getattr(predictor.policy, "camera_views", None)
             views = tuple(keys) if keys else DEFAULT_VIEWS
         cfg = predictor.policy.cfg
         self.skin = predictor.tactile_preprocessor if predictor.policy.tactile else None

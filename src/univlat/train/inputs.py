@@ -41,15 +41,16 @@ def lerobot_training_inputs(paths: Sequence[str | Path], cfg: PolicyConfig, layo
     pre = TactilePreprocessor(layout, deadband=deadband)
     episodes = load_episodes(paths, pre, keys=keys, progress=progress)
     size = cfg.backbone.image_size
-    # GR00T's backbone brings its own image transforms (its processor); ours crop and resize
-    transform = (None if cfg.backbone.kind == "qwen3vl"
-                 else ViewTransform(size=size, resize=size, train=False))
+    # a pretrained VLM brings its own image transforms (its processor); ours crop and resize
+    pretrained = cfg.backbone.kind in ("qwen3vl", "paligemma")
+    transform = None if pretrained else ViewTransform(size=size, resize=size, train=False)
     if cache_dir is True:
         cache_dir = Path(default_cache_dir())
     cache_visual_features(episodes, encoder, progress=progress, transform=transform,
                           cache_dir=cache_dir or None)
-    if cfg.backbone.kind == "qwen3vl":  # GR00T normalises with q01/q99 and clips
-        normalizer = Normalizer.fit(episodes, {"state": "quantile", "action": "quantile",
+    if pretrained:  # q01/q99: GR00T clips, pi0.5 does not
+        mode = "quantile" if cfg.backbone.kind == "qwen3vl" else "quantile_unclipped"
+        normalizer = Normalizer.fit(episodes, {"state": mode, "action": mode,
                                                "tactile": "identity"})
     else:
         normalizer = Normalizer.fit(episodes)

@@ -293,10 +293,10 @@ def save_checkpoint(out_dir: Path, step: int, policy: Policy, optimizer, schedul
 
 
 def _restore(ckpt: Path, model: Policy, optimizer, scheduler, rank: int) -> int:
-    from univlat.model.checkpoint_io import read_weights
+    from univlat.model.checkpoint_io import read_policy_weights
 
     state = read_trainer_state(ckpt)
-    load_state(model, read_weights(ckpt), str(ckpt))
+    load_state(model, read_policy_weights(model, ckpt), str(ckpt))
     s = ckpt / STATE_DIR
     optimizer.load_state_dict(torch.load(s / "optimizer.pt", weights_only=True))
     scheduler.load_state_dict(torch.load(s / "scheduler.pt", weights_only=True))
