@@ -83,3 +83,63 @@ def test_full_profile_is_the_paper_matrix():
     assert len(main) == 5 * 4 and all(c.episodes == 20 for c in main)
     assert {c.task for c in abl} == {"sweeping", "backtap"} and len(abl) == 2 * 3
     assert all(c.episodes == 10 for c in abl) and s.demos == 50
+
+
+def test_bases_fine_tune_every_variant_on_each_backbone(monkeypatch, tmp_path):
+    """`experiment --base GR00T --base PI05`: each variant is fine-tuned on each checkpoint
+    for real (tiny ones, one step), the baseline once on its own encoder, the rollouts
+    recorded by backbone, and the report draws the cross-backbone figure."""
+    pytest.importorskip("transformers")
+    from univlat.data.report import episodes_to_lerobot
+    from univlat.data.synthetic import make_backtap_episodes
+    from univlat.eval.report import write_report
+    from univlat.model.gr00t.tiny import make_tiny_gr00t
+    from univlat.model.pi05.tiny import make_tiny_pi05
+    from univlat.serve.service import PolicyService
+    from univlat.tactile.layout import jq_garment
+
+    bases = (make_tiny_gr00t(tmp_path / "gr00t"), make_tiny_pi05(tmp_path / "pi05", "openpi"))
+    data = episodes_to_lerobot(make_backtap_episodes(2, seed=1, frames=60), tmp_path / "data",
+                               jq_garment(), codec="libx264")
+    served, scratch = [], []
+    monkeypatch.setattr(E, "record_or_reuse", lambda *a: data)
+    monkeypatch.setattr(E, "train_or_reuse", lambda cfg, inputs, run_dir, progress:
+                        scratch.append(cfg.variant) or run_dir / "checkpoint")
+
+    def evaluate(ckpt, out, settings, on_episode):  # the checkpoint must load for serving
+        if "diffusion_policy" not in ckpt:
+            served.append(PolicyService.from_checkpoint(ckpt).spec.views)
+        for seed in settings.seeds:
+            on_episode({"seed": seed, "success": seed % 2 == 0, "stages": {}, "reason": "ok"})
+
+    monkeypatch.setattr(E, "evaluate", evaluate)
+    s = E.ExperimentSettings.quick(variants=("no_tactile", "univlat", "diffusion_policy"),
+                                   episodes=2, out_dir=tmp_path / "exp", steps=1, batch_size=2,
+                                   lr=1e-4, bases=bases, progress=False, traces=False)
+    records = E.run_experiment(s).read()
+    got = {(r["backbone"], r["variant"]) for r in records}
+    assert got == {("gr00t_n17", "no_tactile"), ("gr00t_n17", "univlat"), ("pi05", "no_tactile"),
+                   ("pi05", "univlat"), ("scratch", "diffusion_policy")}
+    assert len(records) == 5 * 2 and scratch == ["diffusion_policy"]
+    assert served == [("ego_view_left", "ego_view_right")] * 4
+    for backbone in ("gr00t_n17", "pi05"):
+        ckpt = tmp_path / "exp" / "runs" / "backtap" / backbone / "univlat" / "seed42" / \
+            "checkpoint-0000001"
+        assert (ckpt / "model.safetensors").exists()
+    report = write_report([s.out_dir / "results.jsonl"], tmp_path / "report")
+    assert (tmp_path / "report" / "cross_backbone.png").exists()
+    assert "## Success rates (pi05 backbone)" in report.read_text()
+    # a second run finds every rollout recorded: nothing is trained or loaded again
+    served.clear()
+    E.run_experiment(s)
+    assert served == [] and scratch == ["diffusion_policy"]
+
+
+def test_two_bases_of_one_kind_are_refused(tmp_path):
+    pytest.importorskip("transformers")
+    from univlat.config import ConfigError
+    from univlat.model.pi05.tiny import make_tiny_pi05
+
+    bases = (make_tiny_pi05(tmp_path / "a", "openpi"), make_tiny_pi05(tmp_path / "b", "lerobot"))
+    with pytest.raises(ConfigError, match="one checkpoint per backbone"):
+        E.run_experiment(E.ExperimentSettings.quick(bases=bases, out_dir=tmp_path / "exp"))

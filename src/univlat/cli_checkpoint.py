@@ -7,9 +7,6 @@ import argparse
 import json
 from pathlib import Path
 
-#: the G1's interface a fine-tune gets (46-dim proprio, 40 SONIC motion tokens of 64)
-G1_INTERFACE = {"state_dim": 46, "action_dim": 64, "horizon": 40}
-
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     from univlat.config import ConfigError
@@ -22,8 +19,10 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         report = inspect_checkpoint(args.path, args.variant, args.embodiment)
     elif kind == "pi05":
         from univlat.model.pi05.inspect import format_report, inspect_checkpoint
+        from univlat.train.base import G1_ACTION_DIM, G1_HORIZON, G1_STATE_DIM
 
-        interface = {} if args.released_interface else G1_INTERFACE
+        interface = {} if args.released_interface else {
+            "state_dim": G1_STATE_DIM, "action_dim": G1_ACTION_DIM, "horizon": G1_HORIZON}
         report = inspect_checkpoint(args.path, args.variant, **interface)
     else:
         raise ConfigError(f"{args.path}: neither a GR00T N1.7 checkpoint (config.json with "

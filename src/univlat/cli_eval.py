@@ -16,6 +16,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     for key in ("demos", "steps", "batch_size", "lr"):
         if getattr(args, key) is not None:
             kw[key] = getattr(args, key)
+    if args.base:
+        kw["bases"] = tuple(Path(p) for p in args.base)
+        kw["embodiment"] = args.embodiment
     matrix = {}
     if args.tasks:
         matrix["tasks"] = tuple(args.tasks)
@@ -91,7 +94,13 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
                    help="rollouts per cell (default: quick 10, full 20)")
     add_scale_options(e)
     e.add_argument("--lr", type=finite_float(0.0, strict=True), default=None,
-                   help="peak learning rate (default: the profile's)")
+                   help="peak learning rate (default: 3e-4 on the stand-in, a --base's own recipe)")
+    e.add_argument("--base", nargs="+", default=None, metavar="CHECKPOINT",
+                   help="GR00T N1.7 and/or pi0.5 checkpoint directories: every variant is "
+                   "fine-tuned on each (the VLM frozen; the checkpoint's recipe unless --lr), "
+                   "and the report compares the backbones (default: the embedded stand-in)")
+    e.add_argument("--embodiment", default="unitree_g1_sonic",
+                   help="GR00T: the embodiment tag of --base whose projector row is read")
     e.add_argument("--workers", type=bounded_int(1), default=2, help="parallel rollout processes")
     e.add_argument("--no-traces", action="store_true", help="do not keep per-rollout skin "
                    "traces (no contact-dynamics plots or body maps)")

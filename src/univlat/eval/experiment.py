@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from univlat.config import backbone_kind_for, make_config
+from univlat.config import ConfigError, backbone_kind_for, make_config
 from univlat.data.windows import WindowDataset
 from univlat.eval.results import ResultsLog, rollout_key
 from univlat.eval.tables import ABLATION_VARIANTS, MAIN_VARIANTS
@@ -48,9 +48,13 @@ class ExperimentSettings:
     demos: int = 12
     steps: int = 3600
     batch_size: int = 16
-    lr: float = 3e-4
+    lr: float | None = None  # None: 3e-4 on the stand-in, a base's own recipe on a base
     preset: str = "tiny"
     backbone: str = "embedded"
+    # released (or univlat) GR00T N1.7 / pi0.5 checkpoints: every variant is fine-tuned on each
+    # (the cross-backbone comparison); the from-scratch baseline is trained once, as without
+    bases: tuple[Path, ...] = ()
+    embodiment: str = "unitree_g1_sonic"  # GR00T: the projector row a base is read with
     workers: int = 2
     traces: bool = True  # raw skin + events per rollout, for contact-dynamics plots
     progress: bool = True
@@ -115,6 +119,10 @@ def rollout_record(cell: Cell, backbone: str, ckpt: Path, row: dict[str, Any]) -
 
 
 def run_experiment(s: ExperimentSettings) -> ResultsLog:
+    labels = [_base_label(base) for base in s.bases]  # a clear error before any work
+    if len(set(labels)) < len(labels):
+        raise ConfigError(f"--base: one checkpoint per backbone (got {labels}); rollouts are "
+                          "recorded by backbone")
     results = ResultsLog(s.out_dir / "results.jsonl")
     done = results.done_keys()
     layout = jq_garment()
@@ -130,36 +138,93 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
         s.timings[f"{task}/record"] = round(time.time() - t0, 1)
         inputs: dict[str, tuple] = {}  # per backbone kind: episodes + normaliser
         for cell in todo:
-            kind = backbone_kind_for(cell.variant, s.backbone)
-            cfg = make_config(s.preset, cell.variant, **{
-                "backbone.kind": kind, "optim.steps": s.steps, "optim.batch_size": s.batch_size,
-                "optim.lr": s.lr, "optim.seed": cell.seed}, **layout_overrides(layout))
-
-            def load(kind=kind, cfg=cfg, data=data, task=task, inputs=inputs) -> tuple:
-                if kind not in inputs:
-                    t0 = time.time()
-                    encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
-                    inputs[kind] = lerobot_training_inputs([data], cfg, layout, encoder,
-                                                           cache_dir=s.out_dir / "cache",
-                                                           progress=s.progress)
-                    s.timings[f"{task}/{kind}/load+encode"] = round(time.time() - t0, 1)
-                return inputs[kind]
-
-            run_dir = s.out_dir / "runs" / task / cell.variant / f"seed{cell.seed}"
-            t0 = time.time()
-            ckpt = train_or_reuse(cfg, load, run_dir, s.progress)
-            s.timings[f"{task}/{cell.variant}/seed{cell.seed}/train"] = round(time.time() - t0, 1)
-            seeds = [e for e in _episode_seeds(cell)
-                     if (cell.task, cell.variant, kind, cell.seed, e) not in done]
-            t0 = time.time()
-            evaluate(str(ckpt), s.out_dir / "eval" / task / cell.variant / f"seed{cell.seed}",
-                     EvalSettings(task=task, seeds=tuple(seeds), workers=s.workers,
-                                  progress=s.progress, traces=s.traces),
-                     on_episode=lambda row, c=cell, k=kind, p=ckpt: results.append(
-                         rollout_record(c, k, p, row)))
-            s.timings[f"{task}/{cell.variant}/seed{cell.seed}/eval"] = round(time.time() - t0, 1)
+            for backbone, base in _runs_of(cell, s):
+                if not any(_key(cell, backbone, e) not in done for e in _episode_seeds(cell)):
+                    continue
+                run_dir = s.out_dir / "runs" / task / cell.variant / f"seed{cell.seed}"
+                if base is not None:
+                    run_dir = s.out_dir / "runs" / task / backbone / cell.variant / \
+                        f"seed{cell.seed}"
+                t0 = time.time()
+                if base is None:
+                    ckpt = _train_standin(cell, backbone, s, data, inputs, layout, run_dir)
+                else:
+                    ckpt = _train_on_base(cell, base, s, data, layout, run_dir)
+                label = f"{task}/{backbone}/{cell.variant}/seed{cell.seed}"
+                s.timings[f"{label}/train"] = round(time.time() - t0, 1)
+                seeds = [e for e in _episode_seeds(cell) if _key(cell, backbone, e) not in done]
+                t0 = time.time()
+                evaluate(str(ckpt), s.out_dir / "eval" / run_dir.relative_to(s.out_dir / "runs"),
+                         EvalSettings(task=task, seeds=tuple(seeds), workers=s.workers,
+                                      progress=s.progress, traces=s.traces),
+                         on_episode=lambda row, c=cell, k=backbone, p=ckpt: results.append(
+                             rollout_record(c, k, p, row)))
+                s.timings[f"{label}/eval"] = round(time.time() - t0, 1)
     s.timings["total"] = round(time.time() - start, 1)
     return results
+
+
+def _runs_of(cell: Cell, s: ExperimentSettings) -> list[tuple[str, Path | None]]:
+    """(backbone label, base checkpoint or None) pairs a cell is trained and rolled out as."""
+    own = backbone_kind_for(cell.variant, "")
+    if own or not s.bases:  # the from-scratch baseline, or no base: the stand-in
+        return [(own or s.backbone, None)]
+    return [(_base_label(base), base) for base in s.bases]
+
+
+def _base_label(base: Path) -> str:
+    from univlat.train.base import base_kind
+
+    return BASE_LABELS[base_kind(base)]
+
+
+BASE_LABELS = {"gr00t": "gr00t_n17", "pi05": "pi05"}
+
+
+def _train_standin(cell: Cell, kind: str, s: ExperimentSettings, data: Path,
+                   inputs: dict[str, tuple], layout, run_dir: Path) -> Path:
+    cfg = make_config(s.preset, cell.variant, **{
+        "backbone.kind": kind, "optim.steps": s.steps, "optim.batch_size": s.batch_size,
+        "optim.lr": 3e-4 if s.lr is None else s.lr, "optim.seed": cell.seed},
+        **layout_overrides(layout))
+
+    def load() -> tuple:  # one encoding of the task's data per backbone kind
+        if kind not in inputs:
+            t0 = time.time()
+            encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
+            inputs[kind] = lerobot_training_inputs([data], cfg, layout, encoder,
+                                                   cache_dir=s.out_dir / "cache",
+                                                   progress=s.progress)
+            s.timings[f"{cell.task}/{kind}/load+encode"] = round(time.time() - t0, 1)
+        return inputs[kind]
+
+    return train_or_reuse(cfg, load, run_dir, s.progress)
+
+
+def _train_on_base(cell: Cell, base: Path, s: ExperimentSettings, data: Path, layout,
+                   run_dir: Path) -> Path:
+    """Fine-tune `cell.variant` on `base` (the checkpoint's recipe, the experiment's scale)."""
+    from univlat.train.base import prepare_base_run
+
+    ckpt = run_dir / f"checkpoint-{s.steps:07d}"
+    if ckpt.exists():
+        return ckpt
+    overrides: dict[str, Any] = {"optim.steps": s.steps, "optim.batch_size": s.batch_size,
+                                 "optim.seed": cell.seed}
+    if s.lr is not None:
+        overrides["optim.lr"] = s.lr
+    run = prepare_base_run(base, cell.variant, [data], layout, overrides=overrides,
+                           embodiment=s.embodiment, cache_dir=s.out_dir / "cache",
+                           progress=s.progress)
+    train_policy(run.model.cfg, run.dataset, run.normalizer,
+                 RunSettings(out_dir=run_dir, log_every=50, save_every=s.steps, keep_last=1,
+                             progress=s.progress, tensorboard=False), model=run.model)
+    return ckpt
+
+
+def _key(cell: Cell, backbone: str, episode: int) -> tuple:
+    return rollout_key({"task": cell.task, "variant": cell.variant, "backbone": backbone,
+                        "seed": cell.seed, "episode": episode})
 
 
 def _episode_seeds(cell: Cell) -> list[int]:
@@ -167,7 +232,5 @@ def _episode_seeds(cell: Cell) -> list[int]:
 
 
 def _missing(cell: Cell, s: ExperimentSettings, done: set[tuple]) -> bool:
-    kind = backbone_kind_for(cell.variant, s.backbone)
-    return any(rollout_key({"task": cell.task, "variant": cell.variant, "backbone": kind,
-                            "seed": cell.seed, "episode": e}) not in done
-               for e in _episode_seeds(cell))
+    return any(_key(cell, backbone, e) not in done
+               for backbone, _ in _runs_of(cell, s) for e in _episode_seeds(cell))

@@ -109,6 +109,9 @@ def cross_backbone_bars(records: list[dict[str, Any]], path: str | Path) -> Path
     ax2.set_xticks(np.arange(len(pairs)), [f"{b}\n{v}" for b, v in pairs], fontsize=6,
                    rotation=30)
     ax2.set_ylim(0, 105)
+    if np.isnan(scores).all():
+        ax2.text(0.5, 0.5, "no Composed Cleanup rollouts", ha="center", va="center",
+                 transform=ax2.transAxes, fontsize=8, color="0.4")
     ax2.set_title("Composed Cleanup S_stage")
     fig.tight_layout()
     out = save_figure(fig, path)

@@ -162,6 +162,22 @@ class TactileAnchoredPrediction:
                 mons.update(collapse_monitors(preds[m].detach()[valid], f"monitor/pred_{m}"))
         return losses, mons
 
+    def _total_losses(self, action_loss: torch.Tensor, batch: dict, pre: dict,
+                      out: torch.Tensor, monitors: bool) -> dict[str, torch.Tensor]:
+        """`loss` = the action loss + the weighted latent losses, each also reported alone."""
+        losses = {"loss_action": action_loss}
+        total = action_loss
+        if self.tactile_aux is not None:
+            pred_losses, mons = self._prediction_losses(batch, pre, out, monitors)
+            for m, parts in pred_losses.items():
+                total = total + self.cfg.prediction.weight(m) * parts["total"]
+                losses[f"loss_{m}"] = parts["total"]
+                losses[f"loss_{m}_cos"] = parts["cos"]
+                losses[f"loss_{m}_mag"] = parts["mag"]
+            losses.update(mons)
+        losses["loss"] = total
+        return losses
+
     def _teachers(self) -> list[tuple[str, EMATeacher, nn.Module]]:
         """(modality, EMA teacher, online encoder it follows) for each teacher built."""
         aux, out = self.tactile_aux, []
@@ -301,18 +317,7 @@ class UniVLaTPolicy(TactileAnchoredPrediction, nn.Module):
             pre["vlo"].image_mask, pre["emb"], action_valid=step_valid)
         se = (velocity - (action - noise)) ** 2
         action_loss = (se * mask).sum() / mask.sum().clamp_min(1.0)
-        losses = {"loss_action": action_loss}
-        total = action_loss
-        if self.tactile_aux is not None:
-            pred_losses, mons = self._prediction_losses(batch, pre, out, monitors)
-            for m, parts in pred_losses.items():
-                total = total + self.cfg.prediction.weight(m) * parts["total"]
-                losses[f"loss_{m}"] = parts["total"]
-                losses[f"loss_{m}_cos"] = parts["cos"]
-                losses[f"loss_{m}_mag"] = parts["mag"]
-            losses.update(mons)
-        losses["loss"] = total
-        return losses
+        return self._total_losses(action_loss, batch, pre, out, monitors)
 
     def _context(self, pre: dict, out: torch.Tensor) -> torch.Tensor:
         ctx = self.cfg.prediction.context

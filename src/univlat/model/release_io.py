@@ -129,16 +129,17 @@ def exact_dtype(name: str, stored: torch.dtype, want: torch.dtype | None) -> tor
 
 
 def check_layout(expected: dict[str, tuple[int, ...]], stored: dict[str, StoredTensor],
-                 path: Path, ignored: dict[str, str], optional: tuple[str, ...], what: str
-                 ) -> set[str]:
-    """The names to load; raises for any missing, extra or mis-shaped key. `optional`:
-    prefixes of our modules, which keep their initialisation when the file lacks them."""
+                 path: Path, ignored: dict[str, str], optional: tuple[str, ...], what: str,
+                 file_name: Callable[[str], str] | None = None) -> set[str]:
+    """The names to load; raises for any missing, extra or mis-shaped key, named as in the
+    file (`file_name`: ours -> the release's, where they differ). `optional`: prefixes of our
+    modules, which keep their initialisation when the file lacks them."""
     unexpected = sorted(stored[k].key for k in set(stored) - set(expected) - set(ignored))
     if unexpected:
         raise CheckpointLayoutError(
             f"{path}: {len(unexpected)} tensor(s) the model does not have, e.g. "
             f"{unexpected[:6]}; is this a {what} checkpoint of this config.json?")
-    missing = sorted(k for k in set(expected) - set(stored)
+    missing = sorted((file_name or str)(k) for k in set(expected) - set(stored)
                      if k not in ignored and not k.startswith(optional))
     if missing:
         raise CheckpointLayoutError(f"{path}: {len(missing)} tensor(s) missing from the file, "
@@ -261,3 +262,14 @@ def parameters_by_module(stored: dict[str, StoredTensor], modules: dict[str, str
 def module_of(name: str, modules: dict[str, str]) -> str:
     best = max((p for p in modules if name.startswith(p)), key=len, default=None)
     return modules[best] if best else "other"
+
+
+def load_outcome_lines(load: dict, interface: str) -> list[str]:
+    """`inspect`'s account of loading as a variant: loaded, ignored with reasons, new by module,
+    or why it would fail. `interface`: what the variant is loaded with (widths, embodiment)."""
+    if not load["ok"]:
+        return [f"  loading as {load['variant']} would FAIL: {load['error']}"]
+    lines = [f"  loading as {load['variant']} ({interface}): {load['loaded']} tensors loaded"]
+    lines += [f"    ignored {k}: {why}" for k, why in load["ignored"].items()]
+    lines += [f"    new, initialised: {n} tensors of the {mod}" for mod, n in load["new"].items()]
+    return lines

@@ -112,7 +112,7 @@ def prepare_base_run(base: str | Path, variant: str, data: Sequence[str | Path],
         model, report, _ = load_gr00t(base, variant, tag=embodiment, overrides=overrides,
                                       state_dim=G1_STATE_DIM, action_dim=G1_ACTION_DIM,
                                       device=device)
-    log.info("base %s: %d tensors loaded, %d new (tactile pathway and predictors), %d ignored",
+    log.info("base %s: %d tensors loaded, %d new (initialised here), %d ignored",
              base, len(report.loaded), len(report.new), len(report.ignored))
     cfg = model.cfg
     episodes, normalizer = lerobot_training_inputs(data, cfg, layout, model.backbone,

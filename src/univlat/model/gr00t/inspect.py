@@ -17,7 +17,7 @@ from univlat.model.gr00t.checkpoint import (
     read_headers,
 )
 from univlat.model.gr00t.release import DEFAULT_TAG, read_release_config
-from univlat.model.release_io import module_of, parameters_by_module
+from univlat.model.release_io import load_outcome_lines, module_of, parameters_by_module
 
 #: module groups parameter counts are reported by (longest prefix wins)
 MODULES = {
@@ -103,14 +103,7 @@ def format_report(r: dict[str, Any]) -> str:
     if "embodiments" in r:
         tags = ", ".join(f"{t}={i}" for t, i in r["embodiments"].items())
         lines.append(f"  embodiments: {tags}; statistics for {r['statistics_tags'] or 'none'}")
-    if load["ok"]:
-        lines.append(f"  loading as {load['variant']} ({load['embodiment']}, projector row "
-                     f"{load['embodiment_id']}, state {load['state_dim']}, action "
-                     f"{load['action_dim']}): {load['loaded']} tensors loaded")
-        for k, why in load["ignored"].items():
-            lines.append(f"    ignored {k}: {why}")
-        for mod, n in load["new"].items():
-            lines.append(f"    new, initialised: {n} tensors of the {mod}")
-    else:
-        lines.append(f"  loading as {load['variant']} would FAIL: {load['error']}")
+    lines += load_outcome_lines(load, f"{load.get('embodiment')}, projector row "
+                                f"{load.get('embodiment_id')}, state {load.get('state_dim')}, "
+                                f"action {load.get('action_dim')}")
     return "\n".join(lines)

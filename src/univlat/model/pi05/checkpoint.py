@@ -253,7 +253,7 @@ def plan_load(path: str | Path, variant: str | None = None, *,
             new.append(name)
     excused = {**ignored, LM_HEAD: "tied to the token embedding"}
     names = check_layout(expected, stored, path, excused, (TACTILE, AUX_PREFIX, *ACTION_PROJ),
-                         "pi0.5")
+                         "pi0.5", file_name=lambda n: file_name(n, vision))
     new += sorted(k for k in expected if k.startswith((TACTILE, AUX_PREFIX)) and k not in stored)
     report_ignored = {stored[k].key: v for k, v in ignored.items()}
     report_ignored.update(replaced)

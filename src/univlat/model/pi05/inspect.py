@@ -11,6 +11,7 @@ from univlat.model.pi05.checkpoint import WRAPPERS, plan_load
 from univlat.model.pi05.release import read_release
 from univlat.model.release_io import (
     CheckpointLayoutError,
+    load_outcome_lines,
     module_of,
     parameters_by_module,
     read_headers,
@@ -86,14 +87,6 @@ def format_report(r: dict[str, Any]) -> str:
              f"{r['file_bytes'] / 2**20:.1f} MiB, dtypes {r['dtypes']}"]
     for name, n in r["parameters"].items():
         lines.append(f"    {n / 1e6:10.2f} M  {name}")
-    if load["ok"]:
-        lines.append(f"  loading as {load['variant']} (state {load['state_dim']}, action "
-                     f"{load['action_dim']}, horizon {load['horizon']}): {load['loaded']} "
-                     "tensors loaded")
-        for k, why in load["ignored"].items():
-            lines.append(f"    ignored {k}: {why}")
-        for mod, n in load["new"].items():
-            lines.append(f"    new, initialised: {n} tensors of the {mod}")
-    else:
-        lines.append(f"  loading as {load['variant']} would FAIL: {load['error']}")
+    lines += load_outcome_lines(load, f"state {load.get('state_dim')}, action "
+                                f"{load.get('action_dim')}, horizon {load.get('horizon')}")
     return "\n".join(lines)

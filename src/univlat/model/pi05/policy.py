@@ -214,18 +214,7 @@ class Pi05Policy(TactileAnchoredPrediction, nn.Module):
         velocity, out = self._velocity(pre, x_t, time)
         se = (velocity - (noise - action)) ** 2
         action_loss = (se * mask).sum() / mask.sum().clamp_min(1.0)
-        losses = {"loss_action": action_loss}
-        total = action_loss
-        if self.tactile_aux is not None:
-            pred_losses, mons = self._prediction_losses(batch, pre, out, monitors)
-            for m, parts in pred_losses.items():
-                total = total + self.cfg.prediction.weight(m) * parts["total"]
-                losses[f"loss_{m}"] = parts["total"]
-                losses[f"loss_{m}_cos"] = parts["cos"]
-                losses[f"loss_{m}_mag"] = parts["mag"]
-            losses.update(mons)
-        losses["loss"] = total
-        return losses
+        return self._total_losses(action_loss, batch, pre, out, monitors)
 
     def _context(self, pre: dict, out: torch.Tensor) -> torch.Tensor:
         ctx = self.cfg.prediction.context
