@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import argparse
 import copy
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import torch
@@ -82,12 +80,11 @@ def inputs(B: int, tokens: dict[str, int], cfg, device: torch.device,
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-
 def main() -> None:
+    from touch_cost import chunk_latencies, report_training, training_step_peak
+
+    from univlat.train.trainer import parameter_groups
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--calls", type=int, default=20)
     ap.add_argument("--batch", type=int, default=8)
@@ -97,51 +94,25 @@ def main() -> None:
     device = torch.device(args.device)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
-    lat: dict[str, list[float]] = {}
-    policies = {}
+    policies, made = {}, {}
     for variant in ("no_tactile", "univlat"):
-        policy, tokens, cfg = build(variant, device, args.tiny, dtype)
+        policy, *made[variant] = build(variant, device, args.tiny, dtype)
         policy.action_head.to(dtype)
         if policy.tactile is not None:
             policy.tactile.to(dtype)
-        policies[variant] = (policy.eval(), tokens, cfg)
-        lat[variant] = []
-    for k in range(args.calls + 3):
-        for variant, (policy, tokens, cfg) in policies.items():
-            batch = inputs(1, tokens, cfg, device, False)
-            sync(device)
-            t0 = time.perf_counter()
-            policy.predict_chunk(batch)
-            sync(device)
-            if k >= 3:
-                lat[variant].append(time.perf_counter() - t0)
+        policies[variant] = policy.eval()
+    lat = chunk_latencies(policies, lambda v: inputs(1, *made[v], device, False), args.calls,
+                          device)
     print(f"## GR00T N1.7 {'tiny' if args.tiny else 'full size'}, random weights, {card}, "
           f"{dtype}")
-    for variant, values in lat.items():
-        print(f"chunk latency {variant}: median {statistics.median(values) * 1e3:.1f} ms "
-              f"(4 Euler steps, {len(values)} calls)")
+    for variant, ms in lat.items():
+        print(f"chunk latency {variant}: median {ms:.1f} ms (4 Euler steps, {args.calls} calls)")
     del policies
-    policy, tokens, cfg = build("univlat", device, args.tiny, torch.bfloat16
-                                     if device.type == "cuda" else torch.float32)
-    policy.train()
-    from univlat.train.trainer import parameter_groups
-
+    policy, tokens, cfg = build("univlat", device, args.tiny, dtype)
     opt = torch.optim.AdamW(parameter_groups(policy, 1e-5), lr=1e-4)
-    batch = inputs(args.batch, tokens, cfg, device, True)
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    for _ in range(2):
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            loss = policy(batch)["loss"]
-        loss.backward()
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-    sync(device)
-    if device.type == "cuda":
-        peak = torch.cuda.max_memory_allocated(device) / 2**30
-        print(f"training step, batch {args.batch}: peak CUDA memory {peak:.1f} GiB")
-    trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
-    print(f"trainable parameters {trainable / 1e9:.3f} B, loss {float(loss.detach()):.3f}")
+    peak, loss = training_step_peak(policy, inputs(args.batch, tokens, cfg, device, True), opt,
+                                    device)
+    report_training(policy, peak, loss, args.batch)
 
 
 if __name__ == "__main__":

@@ -136,6 +136,39 @@ def make_tiny_pi05(out: str | Path, layout: str = "lerobot", seed: int = 0,
     return Path(out)
 
 
+def write_random_release(out: str | Path, seed: int = 0, dtype: torch.dtype = torch.bfloat16
+                         ) -> Path:
+    """A random checkpoint at `lerobot/pi05_base`'s full size and layout (Gemma 2B + 300M,
+    SigLIP so400m/14 at 224 px, the tied embedding stored once as the LM head, one
+    model.safetensors), for load-memory benchmarks: each tensor drawn straight in `dtype`, so
+    memory stays near the file's size. The tokenizer is the byte-level stand-in."""
+    from safetensors.torch import save_file
+
+    from univlat.model.pi05.release import RELEASED_DEFAULTS
+
+    config = {**RELEASED_DEFAULTS, "input_features": {
+        **{f"observation.images.{v}": {"type": "VISUAL", "shape": [3, 224, 224]}
+           for v in ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")},
+        "observation.state": {"type": "STATE", "shape": [STATE_DIM]}},
+        "output_features": {"action": {"type": "ACTION", "shape": [32]}}}
+    with building_dir(Path(out)) as tmp:
+        (tmp / "config.json").write_text(json.dumps(config, indent=2))
+        write_tokenizer(tmp / "tokenizer")
+        shapes = released_shapes(tmp)
+        shapes.pop("paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight")
+        shapes["paligemma_with_expert.paligemma.lm_head.weight"] = (257_152, 2048)
+        g = torch.Generator().manual_seed(seed)
+        state = {}
+        for name in sorted(shapes):
+            t = torch.empty(shapes[name], dtype=dtype)
+            state[name] = (t.normal_(1.0, 0.1, generator=g) if _is_norm(name, shapes[name])
+                           else t.normal_(0.0, 0.02, generator=g))
+        save_file(state, str(tmp / "model.safetensors"), metadata={"format": "pt"})
+        del state
+        _write_stats(tmp, "lerobot", np.random.default_rng(seed))
+    return Path(out)
+
+
 def _stats(dim: int, rng: np.random.Generator) -> dict[str, list[float]]:
     q01 = -1.0 - rng.random(dim)
     q99 = 1.0 + rng.random(dim)
