@@ -116,6 +116,49 @@ def test_schema_errors_name_the_key(service, edit, match):
         service.infer(obs)
 
 
+def test_a_jittery_skin_stream_is_accepted_within_the_staleness_limit(service):
+    """The robot-side buffer holds the latest sample at or before each 50 Hz grid time; when
+    frames arrive in bursts (a loaded machine, a network hiccup) a held sample is older than its
+    grid time. Within the staleness limit (60 ms) that is the history the policy was trained
+    on (the dataset resampling holds samples the same way) and must be served; beyond it the
+    request is refused naming the frame. Fake clock: stamps are given, not measured."""
+    from univlat.serve.tactile_buffer import TactileBuffer
+
+    devices = {d.name: d.channels for d in jq_garment().devices}
+    buf = TactileBuffer(devices, calibration_frames=1)
+    stream = [9.80 + 0.01 * k for k in range(15)] + [10.0]  # 100 Hz, then a 50 ms burst gap
+    for t in stream:
+        for d, c in devices.items():
+            buf.push(d, np.full(c, 12, np.uint8), t)
+    obs = observation()
+    frames, times = buf.window(10.0)
+    # grid 9.94, 9.96, 9.98, 10.00 -> samples 9.94, 9.94, 9.94, 10.00 (held up to 40 ms)
+    np.testing.assert_allclose(times["torso"], [9.94, 9.94, 9.94, 10.0])
+    for d in devices:
+        obs[S.TACTILE + d], obs[S.TACTILE_TIMES + d] = frames[d], times[d]
+    assert service.infer(obs)["actions"].shape == (40, 64)
+    stream_gap = {d: np.array([9.89, 9.90, 9.92, 10.0]) for d in devices}
+    obs_gap = observation()
+    for d in devices:
+        obs_gap[S.TACTILE_TIMES + d] = stream_gap[d]
+    # each frame at most 50 ms older than its grid time (span 0.11 s): served
+    assert service.infer(obs_gap)["actions"].shape == (40, 64)
+    too_old = observation()
+    too_old[S.TACTILE_TIMES + "torso"] = np.array([9.90, 9.91, 9.91, 10.0])  # span 0.10 s
+    with pytest.raises(S.SchemaError, match=r"tactile_timestamps.torso: frame 2 is 70 ms older "
+                       r"than its 50 Hz grid time"):
+        service.infer(too_old)
+    no_stamp = observation()
+    no_stamp.pop(S.TIMESTAMP)
+    for d in devices:
+        no_stamp[S.TACTILE_TIMES + d] = stream_gap[d]
+    # span 0.11 s: within (T - 1) x 20 ms + the limit
+    assert service.infer(no_stamp)["actions"].shape == (40, 64)
+    no_stamp[S.TACTILE_TIMES + "torso"] = np.array([9.7, 9.8, 9.9, 10.0])
+    with pytest.raises(S.SchemaError, match="4 frames span 0.300 s"):
+        service.infer(no_stamp)
+
+
 # ------------------------------------------------------------------ websocket transport
 def test_websocket_metadata_inference_and_error_replies(service):
     with WebsocketPolicyServer(service, port=0, max_request_bytes=2**20) as server:

@@ -210,17 +210,26 @@ def _tactile(obs: dict, spec: ObservationSpec, skin: TactilePreprocessor,
         if not np.all(np.isfinite(times)) or np.any(np.diff(times) < 0):
             raise SchemaError(f"{TACTILE_TIMES + dev}: expected finite, non-decreasing times, "
                               f"got {times.tolist()}")
+        # a held sample (the latest at or before its grid time, as the dataset resampling
+        # holds them) may be up to the staleness limit older than its grid time
+        limit = spec.max_staleness_s
         span = times[-1] - times[0]
-        if span > (spec.history + 1) * GRID_DT:
+        if span > (spec.history - 1) * GRID_DT + limit + 1e-9:
             raise SchemaError(f"{TACTILE_TIMES + dev}: {spec.history} frames span {span:.3f} s; "
                               f"expected the last {(spec.history - 1) * GRID_DT:.2f} s on the "
-                              "50 Hz grid")
+                              f"50 Hz grid, each frame at most {limit * 1e3:.0f} ms older than "
+                              "its grid time")
         if stamp is not None:
             age = stamp - times[-1]
-            if age > spec.max_staleness_s:
+            if age > limit:
                 raise SchemaError(f"{TACTILE + dev}: newest sample is {age * 1e3:.0f} ms older "
-                                  f"than the observation (limit {spec.max_staleness_s * 1e3:.0f} "
-                                  "ms): is the skin stream running?")
+                                  f"than the observation (limit {limit * 1e3:.0f} ms): is the "
+                                  "skin stream running?")
+            lag = stamp - GRID_DT * np.arange(spec.history - 1, -1, -1) - times
+            k = int(np.argmax(lag))
+            if lag[k] > limit + 1e-9:
+                raise SchemaError(f"{TACTILE_TIMES + dev}: frame {k} is {lag[k] * 1e3:.0f} ms "
+                                  f"older than its 50 Hz grid time (limit {limit * 1e3:.0f} ms)")
         base = _array(obs, TACTILE_BASELINE + dev, required=False)
         if base is not None:
             _shape(TACTILE_BASELINE + dev, base, (channels,))
