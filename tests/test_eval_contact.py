@@ -157,3 +157,49 @@ def test_align_and_plot(tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))
     with pytest.raises(KeyError, match="no event 'lift'"):
         plot_contact_dynamics([a], tmp_path / "x.png", align_to="lift")
+
+
+def test_contact_command_names_the_task_and_writes_into_a_directory(tmp_path, monkeypatch,
+                                                                    capsys):
+    """`univlat contact DATASET@0 --out DIR`: the figure goes inside DIR as contact_<task>.png
+    (not an extension-less file at DIR), titled by the recording's task and the device its
+    contact story is told on (the torso for Back-Tap, the right sleeve otherwise)."""
+    pytest.importorskip("pyarrow")
+    import univlat.eval.contact as C
+    from univlat.cli import main
+    from univlat.data.lerobot import LeRobotWriter
+
+    seen = {}
+    real = C.plot_contact_dynamics
+
+    def spy(traces, path, title="", align_to=None):
+        seen["title"], seen["y"] = title, traces[0].y
+        return real(traces, path, title=title, align_to=align_to)
+
+    monkeypatch.setattr(C, "plot_contact_dynamics", spy)
+    torso, base = _arm_frames(60, seed=3)  # any 256-channel device
+    root = tmp_path / "bt"
+    w = LeRobotWriter(root, fps=50, features={
+        "observation.tactile.torso": {"dtype": "uint8", "shape": [256], "names": None},
+        "observation.tactile.right_arm": {"dtype": "uint8", "shape": [256], "names": None}})
+    w.add_episode({"observation.tactile.torso": torso,
+                   "observation.tactile.right_arm": np.full_like(torso, 7)}, task="walk")
+    w.finalize()
+    (root / "meta" / "sim_recording.json").write_text(json.dumps({"task": "backtap"}))
+    assert main(["contact", f"{root}@0", "--out", str(tmp_path / "figs")]) == 0
+    assert (tmp_path / "figs" / "contact_backtap.png").is_file()
+    assert seen["title"] == "Back-Tap Walking contact dynamics (torso)"
+    np.testing.assert_allclose(seen["y"], arm_response(torso, base))  # the torso, not the arm
+    assert main(["contact", f"{root}@0", "--device", "right_arm", "--out",
+                 str(tmp_path / "arm.png")]) == 0
+    assert (tmp_path / "arm.png").is_file() and seen["y"].max() == 0.0
+    # a rollout trace says its task too; sources from different tasks get a neutral title
+    npz = write_rollout(tmp_path / "r.npz", np.arange(60) / 100, {"right_arm": torso},
+                        EVENTS, task="basket")
+    assert main(["contact", str(npz), "--out", str(tmp_path / "figs/")]) == 0
+    assert seen["title"] == "Basket Loading contact dynamics (right arm)"
+    assert (tmp_path / "figs" / "contact_basket.png").is_file()
+    plain = write_rollout(tmp_path / "p.npz", np.arange(60) / 100, {"right_arm": torso})
+    assert main(["contact", str(npz), str(plain), "--out", str(tmp_path / "two.png")]) == 0
+    assert seen["title"] == "Contact dynamics (right arm)"
+    capsys.readouterr()

@@ -51,6 +51,18 @@ def test_info_table_and_validation(recorded, tmp_path):
     root, _ = recorded
     table = dataset_table([root])
     assert "| 3 | 360 | 00:07 |" in table and "**Total** | 3 | 360" in table
+    # a dataset known only by its instruction shows it shortened, not a paragraph per row
+    row = table.splitlines()[2]
+    assert len(row.split("|")[1].strip()) <= 48
+    # a simulator recording is named by its task
+    import json
+    import shutil
+
+    sim = tmp_path / "sim"
+    shutil.copytree(root, sim)
+    (sim / "meta" / "sim_recording.json").write_text(json.dumps({"task": "backtap"}))
+    assert "| Back-Tap Walking | 3 | 360 | 00:07 |" in dataset_table(
+        [sim], {"backtap": "Back-Tap Walking"})
     assert validate_dataset(root, jq_garment()) == []
     from univlat.tactile.layout import SkinLayout
 

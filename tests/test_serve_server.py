@@ -155,7 +155,7 @@ def test_a_jittery_skin_stream_is_accepted_within_the_staleness_limit(service):
     # span 0.11 s: within (T - 1) x 20 ms + the limit
     assert service.infer(no_stamp)["actions"].shape == (40, 64)
     no_stamp[S.TACTILE_TIMES + "torso"] = np.array([9.7, 9.8, 9.9, 10.0])
-    with pytest.raises(S.SchemaError, match="4 frames span 0.300 s"):
+    with pytest.raises(S.SchemaError, match=r"4 frames span 0\.300 s"):
         service.infer(no_stamp)
 
 

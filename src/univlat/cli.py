@@ -131,7 +131,9 @@ def cmd_data(args: argparse.Namespace) -> int:
     from univlat.tactile.layout import load_layout
 
     if args.data_command == "info":
-        print(report.dataset_table(args.paths))
+        from univlat.eval.tables import TASK_TITLES
+
+        print(report.dataset_table(args.paths, TASK_TITLES))
         return 0
     if args.data_command == "stats":
         from univlat.data.lerobot import LeRobotDataset

@@ -55,14 +55,29 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_contact(args: argparse.Namespace) -> int:
-    from univlat.eval.contact import plot_contact_dynamics, trace_from_dataset, trace_from_rollout
+    from univlat.eval.contact import (
+        contact_device,
+        figure_path,
+        plot_contact_dynamics,
+        source_task,
+        trace_from_dataset,
+        trace_from_rollout,
+    )
+    from univlat.eval.tables import TASK_TITLES
 
+    tasks = {source_task(item.partition("@")[0]) for item in args.sources}
+    task = tasks.pop() if len(tasks) == 1 else None  # the title names one task, or none
+    device = args.device or contact_device(task)
     traces = []
     for item in args.sources:
         path, _, episode = item.partition("@")
-        traces.append(trace_from_rollout(path) if path.endswith(".npz")
-                      else trace_from_dataset(path, int(episode or 0), device=args.device))
-    out = plot_contact_dynamics(traces, args.out, align_to=args.align_to)
+        traces.append(trace_from_rollout(path, device=device) if path.endswith(".npz")
+                      else trace_from_dataset(path, int(episode or 0), device=device))
+    where = device.replace("_", " ")
+    title = (f"{TASK_TITLES.get(task, task)} contact dynamics ({where})" if task
+             else f"Contact dynamics ({where})")
+    out = figure_path(args.out, f"contact_{task or 'traces'}")
+    out = plot_contact_dynamics(traces, out, title=title, align_to=args.align_to)
     print(f"written: {out}")
     return 0
 
@@ -116,12 +131,15 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     r.add_argument("--no-figures", action="store_true", help="tables only")
     r.set_defaults(func=cmd_report)
 
-    c = sub.add_parser("contact", help="plot the right-arm response y(t) of rollout traces "
-                       "(.npz) or dataset episodes (DIR@EPISODE)", formatter_class=fmt)
+    c = sub.add_parser("contact", help="plot a sleeve's response y(t) (the right arm by "
+                       "default) of rollout traces (.npz) or dataset episodes (DIR@EPISODE)",
+                       formatter_class=fmt)
     c.add_argument("sources", nargs="+", metavar="SOURCE",
                    help="a rollout trace (.npz) or a dataset episode as DIR@EPISODE")
-    c.add_argument("--out", default="contact.png", help="figure to write (PNG)")
-    c.add_argument("--device", default="right_arm",
-                   help="skin device whose response y(t) is plotted (dataset sources)")
+    c.add_argument("--out", default="contact.png", help="figure to write (PNG), or a directory "
+                   "to write contact_<task>.png into")
+    c.add_argument("--device", default=None,
+                   help="skin device whose response y(t) is plotted (default: the task's: the "
+                   "torso for Back-Tap, else the right sleeve)")
     c.add_argument("--align-to", default=None, help="event name at t = 0, e.g. handover")
     c.set_defaults(func=cmd_contact)

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -22,15 +23,38 @@ def _duration(seconds: float) -> str:
     return f"{h}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
 
 
-def dataset_table(roots: Sequence[str | Path]) -> str:
-    """Episodes, frames and duration per task, with a total row (Markdown)."""
+def recorded_task(root: str | Path) -> str | None:
+    """The simulator task a dataset was recorded from (`meta/sim_recording.json`), if any."""
+    meta = Path(root) / "meta" / "sim_recording.json"
+    if not meta.is_file():
+        return None
+    try:
+        return json.loads(meta.read_text()).get("task")
+    except (OSError, ValueError):
+        return None
+
+
+def task_label(instruction: str, max_chars: int = 48) -> str:
+    """A table cell for a task known only by its instruction: the instruction, shortened."""
+    text = " ".join(instruction.split())
+    return text if len(text) <= max_chars else text[:max_chars - 1].rstrip() + "\u2026"
+
+
+def dataset_table(roots: Sequence[str | Path], titles: Mapping[str, str] | None = None) -> str:
+    """Episodes, frames and duration per task, with a total row (Markdown). A simulator
+    recording is named by its task (`titles` maps task ids to names, e.g. 'Back-Tap Walking');
+    any other dataset by its instruction, shortened."""
     per_task: dict[str, list[int]] = defaultdict(lambda: [0, 0])
     fps_seen = set()
     for root in roots:
         ds = LeRobotDataset(root)
         fps_seen.add(ds.fps)
+        sim_task = recorded_task(root)
         for ep in ds.episodes:
-            task = ep.tasks[0] if ep.tasks else Path(root).name
+            if sim_task is not None:
+                task = (titles or {}).get(sim_task, sim_task)
+            else:
+                task = task_label(ep.tasks[0]) if ep.tasks else Path(root).name
             per_task[task][0] += 1
             per_task[task][1] += ep.length
     fps = fps_seen.pop() if len(fps_seen) == 1 else None

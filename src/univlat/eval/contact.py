@@ -13,6 +13,7 @@ Rollout trace files (`.npz`, written by the closed-loop evaluator, one per episo
     events            0-d str        optional: JSON [[t, name], ...], e.g. "handover",
                                      "place:<kind>", "remove" (Basket Loading's task events)
     label             0-d str        optional: what to call the rollout in a legend
+    task              0-d str        optional: the simulator task it was rolled out on
 
 `write_rollout` writes this format and `read_rollout` reads it; `trace_from_rollout` turns one
 into a `ContactTrace`.
@@ -131,7 +132,7 @@ class Recording:
 
 
 def write_rollout(path: str | Path, time: np.ndarray, frames: dict[str, np.ndarray],
-                  events: Iterable = (), label: str = "") -> Path:
+                  events: Iterable = (), label: str = "", task: str = "") -> Path:
     """Write a rollout trace file in the format of the module docstring (atomically)."""
     path = Path(path)
     arrays: dict[str, np.ndarray] = {"time": np.asarray(time, dtype=np.float64)}
@@ -140,6 +141,8 @@ def write_rollout(path: str | Path, time: np.ndarray, frames: dict[str, np.ndarr
     arrays["events"] = np.asarray(json.dumps([[t, n] for t, n in normalise_events(events)]))
     if label:
         arrays["label"] = np.asarray(label)
+    if task:
+        arrays["task"] = np.asarray(task)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp.npz")
     np.savez_compressed(tmp, **arrays)
@@ -166,6 +169,36 @@ def read_rollout(npz_path: str | Path) -> Recording:
             raise ValueError(f"{path}: '{TACTILE_PREFIX}{dev}' expected shape ({len(time)}, C), "
                              f"got {raw.shape}")
     return Recording(label, time, frames, normalise_events(events))
+
+
+#: the skin device whose response tells a task's contact story (the paper plots the right
+#: sleeve for Basket Loading; Back-Tap's touches land on the back)
+CONTACT_DEVICES = {"backtap": "torso"}
+
+
+def contact_device(task: str | None) -> str:
+    return CONTACT_DEVICES.get(task or "", "right_arm")
+
+
+def source_task(source: str | Path) -> str | None:
+    """The simulator task of a rollout trace (its `task` array) or of a recorded dataset
+    (`meta/sim_recording.json`); None when it does not say."""
+    from univlat.data.report import recorded_task
+
+    path = Path(source)
+    if path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as data:
+            return str(data["task"]) if "task" in data.files else None
+    return recorded_task(path)
+
+
+def figure_path(out: str | Path, stem: str) -> Path:
+    """`out` as given when it names a file; inside it, as `<stem>.png`, when it is a
+    directory (existing, or written with a trailing slash or without a suffix)."""
+    text, path = str(out), Path(out)
+    if path.is_dir() or text.endswith(("/", "\\")) or not path.suffix:
+        return path / f"{stem}.png"
+    return path
 
 
 def dataset_events(root: str | Path, episode: int) -> list[Event]:
@@ -297,7 +330,7 @@ def _draw_events(ax, traces: list[ContactTrace], colors: list) -> None:
 
 
 def plot_contact_dynamics(traces: Sequence[ContactTrace], path: str | Path,
-                          title: str = "Basket Loading contact dynamics",
+                          title: str = "Contact dynamics",
                           align_to: str | None = None) -> Path:
     """One PNG like the paper's figure: y(t) per trace with the task events as dashed lines;
     `align_to` (e.g. 'handover') puts each trace's first such event at t = 0."""

@@ -52,7 +52,7 @@ def _first_traces(records: list[dict[str, Any]]) -> dict[tuple[str, str], Path]:
 def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
     """y(t) of one rollout per variant, for each task whose rollouts log events (Basket
     Loading's handover, placements and removal: the paper's figure)."""
-    from univlat.eval.contact import plot_contact_dynamics, trace_from_rollout
+    from univlat.eval.contact import contact_device, plot_contact_dynamics, trace_from_rollout
 
     traces = _first_traces(records)
     figures = []
@@ -60,7 +60,7 @@ def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
         curves = []
         for (t, variant), path in traces.items():
             if t == task:
-                trace = trace_from_rollout(path)
+                trace = trace_from_rollout(path, device=contact_device(task))
                 trace.label = VARIANT_TITLES.get(variant, variant)
                 curves.append(trace)
         if not any(c.events for c in curves):
@@ -69,7 +69,8 @@ def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
             else None
         figures.append(plot_contact_dynamics(
             curves, out / f"contact_{task}.png",
-            title=f"{TASK_TITLES.get(task, task)} contact dynamics (right arm)", align_to=align))
+            title=f"{TASK_TITLES.get(task, task)} contact dynamics "
+                  f"({contact_device(task).replace('_', ' ')})", align_to=align))
     return figures
 
 
@@ -130,7 +131,7 @@ def write_report(results: Sequence[str | Path], out_dir: str | Path,
     if datasets:
         from univlat.data.report import dataset_table
 
-        parts += ["## Demonstrations", "", dataset_table(list(datasets)), ""]
+        parts += ["## Demonstrations", "", dataset_table(list(datasets), TASK_TITLES), ""]
     if figures:
         from univlat.eval.figures import cross_backbone_bars, success_bars
 

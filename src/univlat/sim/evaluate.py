@@ -97,8 +97,10 @@ def _run(seed: int, snapshot_every: float, trace_dir: str | None) -> dict[str, A
 
 def write_trace(path: Path, env: Any, events: list[list]) -> Path:
     """The rollout's raw skin stream (100 Hz) and task events, for contact-dynamics plots and
-    body maps: keys time (T,), tactile.<device> (T, C) uint8, events (JSON [[t, name]...])."""
-    arrays = {"time": np.asarray(env.skin_times, np.float64), "events": json.dumps(events)}
+    body maps: keys time (T,), tactile.<device> (T, C) uint8, events (JSON [[t, name]...]),
+    task (its name)."""
+    arrays = {"time": np.asarray(env.skin_times, np.float64), "events": json.dumps(events),
+              "task": env.task.name}
     for dev in env.skin_frames[0]:
         arrays[f"tactile.{dev}"] = np.stack([f[dev] for f in env.skin_frames])
     buf = io.BytesIO()
