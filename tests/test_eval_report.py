@@ -52,3 +52,41 @@ def test_report_from_a_results_file(tmp_path, capsys):
         img = Image.open(out / name)
         assert img.size[0] > 200 and img.size[1] > 100, name
     assert "success.png" in capsys.readouterr().out
+
+
+def test_a_report_without_traces_says_why_and_back_tap_gets_its_contact_plot(tmp_path):
+    """The bench's results keep traces of a few rollouts: the report draws Back-Tap's torso
+    response and body maps from them; results with no trace get a line saying why there are
+    no such figures."""
+    from univlat.eval.report import write_report
+
+    rng = np.random.default_rng(0)
+    torso = rng.integers(8, 12, (300, 256)).astype(np.uint8)
+    torso[100:200, 40:80] = 70  # the palm on the back
+    frames = {"torso": torso, "left_arm": np.full((300, 256), 9, np.uint8),
+              "right_arm": np.full((300, 256), 9, np.uint8)}
+    trace = write_rollout(tmp_path / "bt.npz", np.arange(300) / 100, frames,
+                          events=[[1.0, "press"], [2.0, "release"]], task="backtap")
+    rows = [{"task": "backtap", "variant": v, "seed": 42, "episode": 100000 + i,
+             "success": i < 5, "reason": "ok", **({"trace": str(trace)} if i == 0 else {})}
+            for v in ("no_tactile", "univlat") for i in range(4)]
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    text = write_report([results], tmp_path / "with").read_text()
+    assert "![contact_backtap](contact_backtap.png)" in text
+    assert (tmp_path / "with" / "bodymap_backtap_univlat.png").is_file()
+    assert "kept its skin trace" not in text
+    bare = tmp_path / "bare.jsonl"
+    bare.write_text("".join(json.dumps({k: v for k, v in r.items() if k != "trace"}) + "\n"
+                            for r in rows))
+    text = write_report([bare], tmp_path / "without").read_text()
+    assert "contact_backtap" not in text and "No rollout in these results kept its skin trace" \
+        in text
+
+
+def test_only_the_first_rollouts_of_a_cell_keep_traces():
+    from univlat.sim.evaluate import EVAL_SEED, EvalSettings, _traced
+
+    s = EvalSettings(traces=True, trace_first=2, seeds=(EVAL_SEED + 3, EVAL_SEED + 1))
+    assert [_traced(seed, s) for seed in s.episode_seeds()] == [False, True]
+    assert _traced(EVAL_SEED + 9, EvalSettings(traces=True))  # None: every rollout

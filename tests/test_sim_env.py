@@ -186,3 +186,34 @@ def test_record_writes_a_valid_dataset_and_nothing_on_failure(tmp_path, monkeypa
             camera_size=(16, 16), codec="libx264"))
     assert not (tmp_path / "never").exists()
     assert not list(tmp_path.glob(".tmp-*"))
+
+
+def test_backtap_logs_the_persons_presses_and_releases():
+    env = G1SkinEnv(make_task("backtap"), SimSettings(camera=False))
+    env.reset(seed=3)
+    windows = env.task.params["windows"]
+    assert env.task.events == [e for a, b in windows for e in ((a, "press"), (b, "release"))]
+    assert len(env.task.events) >= 2
+
+
+def test_the_strip_tells_the_episode(tmp_path):
+    """Header with the outcome, each tile's time, and the tiles where the skin was touched
+    outlined (orange), read back from the PNG."""
+    from PIL import Image
+
+    from univlat.sim.evaluate import save_strip, strip_header
+
+    snaps = [np.full((60, 80, 3), 40, np.uint8) for _ in range(3)]
+    notes = [{"t": 0.0, "touched": []}, {"t": 3.0, "touched": ["torso"]},
+             {"t": 6.0, "touched": []}]
+    row = {"seed": 100000, "success": False, "reason": "failed: release@8.7s"}
+    header = strip_header("backtap", "runs/bt/checkpoint-0003600", row)
+    assert header == ("backtap, episode 100000, checkpoint-0003600: FAILED (failed: "
+                      "release@8.7s)")
+    img = np.asarray(Image.open(save_strip(snaps, tmp_path / "s.png", notes, header, False)))
+    assert img.shape == (60 + 30, 3 * 80, 3)
+    orange = np.array([255, 160, 0])
+    border = img[30 + 30, 80]  # left edge of the touched tile, mid-height
+    assert (border == orange).all() and not (img[30 + 30, 0] == orange).all()
+    assert (img[30 + 30, 160] != orange).any()  # the third tile: no touch, no outline
+    assert img[:30, :200].max() > 100  # the header's text

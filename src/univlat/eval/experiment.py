@@ -57,6 +57,7 @@ class ExperimentSettings:
     embodiment: str = "unitree_g1_sonic"  # GR00T: the projector row a base is read with
     workers: int = 2
     traces: bool = True  # raw skin + events per rollout, for contact-dynamics plots
+    trace_episodes: int | None = None  # with traces: only the first N rollouts per cell
     progress: bool = True
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -156,7 +157,8 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
                 t0 = time.time()
                 evaluate(str(ckpt), s.out_dir / "eval" / run_dir.relative_to(s.out_dir / "runs"),
                          EvalSettings(task=task, seeds=tuple(seeds), workers=s.workers,
-                                      progress=s.progress, traces=s.traces),
+                                      progress=s.progress, traces=s.traces,
+                                      trace_first=s.trace_episodes),
                          on_episode=lambda row, c=cell, k=backbone, p=ckpt: results.append(
                              rollout_record(c, k, p, row)))
                 s.timings[f"{label}/eval"] = round(time.time() - t0, 1)

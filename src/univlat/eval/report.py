@@ -50,8 +50,9 @@ def _first_traces(records: list[dict[str, Any]]) -> dict[tuple[str, str], Path]:
 
 
 def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
-    """y(t) of one rollout per variant, for each task whose rollouts log events (Basket
-    Loading's handover, placements and removal: the paper's figure)."""
+    """y(t) of one rollout per variant for each task with traces, on the task's contact device
+    (the paper's figure for Basket Loading, aligned to the handover; Back-Tap's torso with its
+    presses and releases marked)."""
     from univlat.eval.contact import contact_device, plot_contact_dynamics, trace_from_rollout
 
     traces = _first_traces(records)
@@ -63,8 +64,6 @@ def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
                 trace = trace_from_rollout(path, device=contact_device(task))
                 trace.label = VARIANT_TITLES.get(variant, variant)
                 curves.append(trace)
-        if not any(c.events for c in curves):
-            continue
         align = "handover" if any(name == "handover" for c in curves for _, name in c.events) \
             else None
         figures.append(plot_contact_dynamics(
@@ -141,6 +140,11 @@ def write_report(results: Sequence[str | Path], out_dir: str | Path,
         made += contact_figures(records, out)
         made += body_maps(records, out)
         parts += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in made] + [""]
+        if not _first_traces(records):
+            parts += ["No rollout in these results kept its skin trace (they were run with "
+                      "`--no-traces`, or by an older `univlat bench`), so there are no "
+                      "contact-dynamics plots or body maps; rerun the rollouts with traces to "
+                      "get them.", ""]
     path = _write(out / "report.md", "\n".join(parts))
     log.info("report: %s (%d rollouts)", path, len(records))
     return path

@@ -153,7 +153,9 @@ class G1SkinEnv:
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
         cam.trackbodyid = self.handles.torso
-        cam.distance, cam.azimuth, cam.elevation = 2.8, 100.0, -18.0  # from the side
+        # from the side and behind, close enough that the arms, the garment and whoever
+        # touches them fill the frame
+        cam.distance, cam.azimuth, cam.elevation = 1.9, self.task.overview_azimuth, -14.0
         renderer.update_scene(self.data, camera=cam)
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         img = renderer.render()

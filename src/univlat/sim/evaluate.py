@@ -40,6 +40,9 @@ class EvalSettings:
     progress: bool = True
     seeds: tuple[int, ...] | None = None  # explicit episode seeds (overrides seed/episodes)
     traces: bool = False  # write traces/episode_<seed>.npz: raw skin at 100 Hz + task events
+    # with traces: only episodes whose seed is below seed + trace_first (None: all), so a
+    # resumed run traces the same episodes
+    trace_first: int | None = None
 
     def episode_seeds(self) -> list[int]:
         return list(self.seeds) if self.seeds is not None else [self.seed + i
@@ -92,7 +95,11 @@ def _run(seed: int, snapshot_every: float, trace_dir: str | None) -> dict[str, A
         row["events"] = events
     if trace_dir is not None:
         row["trace"] = str(write_trace(Path(trace_dir) / f"episode_{seed}.npz", env, events))
-    return {"row": row, "snapshots": rec.snapshots}
+    return {"row": row, "snapshots": rec.snapshots, "notes": rec.snapshot_notes}
+
+
+def _traced(seed: int, s: EvalSettings) -> bool:
+    return s.trace_first is None or seed < s.seed + s.trace_first
 
 
 def write_trace(path: Path, env: Any, events: list[list]) -> Path:
@@ -112,18 +119,39 @@ def write_trace(path: Path, env: Any, events: list[list]) -> Path:
     return path
 
 
-def save_strip(snapshots: list[np.ndarray], path: Path, period_s: float) -> Path:
-    """Snapshots side by side with their times (PNG)."""
-    from PIL import Image, ImageDraw
+def save_strip(snapshots: list[np.ndarray], path: Path, notes: list[dict[str, Any]],
+               header: str, success: bool) -> Path:
+    """Snapshots side by side, telling the episode: a header with the task, episode and outcome
+    (the failure reason), each tile's time and, outlined, the skin devices touched then."""
+    from PIL import Image, ImageDraw, ImageFont
 
     h, w = snapshots[0].shape[:2]
-    strip = Image.new("RGB", (w * len(snapshots), h))
+    bar = 30
+    strip = Image.new("RGB", (w * len(snapshots), h + bar), (24, 24, 24))
+    big, small = ImageFont.load_default(size=18), ImageFont.load_default(size=14)
+    ImageDraw.Draw(strip).text((8, 5), header, font=big,
+                               fill=(120, 220, 120) if success else (240, 110, 100))
     for i, snap in enumerate(snapshots):
         tile = Image.fromarray(snap)
-        ImageDraw.Draw(tile).text((4, 4), f"t={i * period_s:.0f}s", fill=(255, 255, 255))
-        strip.paste(tile, (i * w, 0))
-    strip.save(path)
+        draw = ImageDraw.Draw(tile)
+        note = notes[i] if i < len(notes) else {}
+        draw.text((6, 4), f"t = {note.get('t', 0.0):.0f} s", font=big, fill=(255, 255, 255),
+                  stroke_width=2, stroke_fill=(0, 0, 0))
+        touched = note.get("touched") or []
+        if touched:
+            draw.rectangle((0, 0, w - 1, h - 1), outline=(255, 160, 0), width=4)
+            draw.text((6, h - 22), "touch: " + ", ".join(d.replace("_", " ") for d in touched),
+                      font=small, fill=(255, 190, 60), stroke_width=2, stroke_fill=(0, 0, 0))
+        strip.paste(tile, (i * w, bar))
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    strip.save(tmp)
+    os.replace(tmp, path)
     return path
+
+
+def strip_header(task: str, policy: str, row: dict[str, Any]) -> str:
+    outcome = "success" if row.get("success") else f"FAILED ({row.get('reason', '?')})"
+    return f"{task}, episode {row.get('seed')}, {Path(policy).name}: {outcome}"
 
 
 def evaluate(policy: str, out_dir: str | Path, s: EvalSettings,
@@ -143,16 +171,18 @@ def evaluate(policy: str, out_dir: str | Path, s: EvalSettings,
     trace_dir = str(out / "traces") if s.traces else None
     rows: dict[int, dict] = {}
     first_snaps: list[np.ndarray] = []
+    first_notes: list[dict[str, Any]] = []
     bar = tqdm(total=len(seeds), desc=f"eval {s.task}", unit="ep", disable=not s.progress)
     with ProcessPoolExecutor(max(1, min(s.workers, len(seeds))), mp_context=get_context("spawn"),
                              initializer=_init_worker, initargs=(policy, s)) as pool:
-        futures = {pool.submit(_run, seed, s.strip_every_s if i == 0 else 0.0, trace_dir): i
+        futures = {pool.submit(_run, seed, s.strip_every_s if i == 0 else 0.0,
+                               trace_dir if _traced(seed, s) else None): i
                    for i, seed in enumerate(seeds)}
         for fut in as_completed(futures):
             res = fut.result()
             rows[futures[fut]] = res["row"]
             if futures[fut] == 0:
-                first_snaps = res["snapshots"]
+                first_snaps, first_notes = res["snapshots"], res["notes"]
             if on_episode is not None:
                 on_episode(res["row"])
             bar.update(1)
@@ -171,7 +201,9 @@ def evaluate(policy: str, out_dir: str | Path, s: EvalSettings,
         summary["chunks"] = int(sum(r.get("chunks", 0) for r in ordered))
         summary["chunks_rejected"] = int(sum(r.get("chunks_rejected", 0) for r in ordered))
     if first_snaps:
-        summary["strip"] = str(save_strip(first_snaps, out / "strip.png", s.strip_every_s))
+        summary["strip"] = str(save_strip(first_snaps, out / "strip.png", first_notes,
+                                          strip_header(s.task, policy, ordered[0]),
+                                          bool(ordered[0]["success"])))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     log.info("%s / %s: %d/%d successful", s.task, policy, summary["successes"], len(ordered))
     return summary

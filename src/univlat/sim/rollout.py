@@ -73,6 +73,21 @@ class EpisodeRecord:
     skin_times: np.ndarray | None = None
     skin_frames: list[dict[str, np.ndarray]] | None = None
     snapshots: list[np.ndarray] = field(default_factory=list)  # third-person images
+    # per snapshot: {"t": seconds, "touched": skin devices pressed at that moment}
+    snapshot_notes: list[dict[str, Any]] = field(default_factory=list)
+
+
+TOUCH_COUNTS = 20  # a taxel this far above its first reading counts as touched (a strip label)
+
+
+def touched_devices(env: G1SkinEnv) -> list[str]:
+    """Skin devices with a taxel pressed now (the newest raw frame against the episode's
+    first, standing one): what a strip marks on its tiles."""
+    if not env.skin_frames:
+        return []
+    first, now = env.skin_frames[0], env.skin_frames[-1]
+    return [d for d in now
+            if (now[d].astype(np.int16) - first[d].astype(np.int16)).max() > TOUCH_COUNTS]
 
 
 def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: bool = False,
@@ -81,7 +96,7 @@ def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: 
     """Reset with `seed`, run until the task's timeout or `done`, evaluate."""
     obs = env.reset(seed)
     controller.reset(env, seed)
-    frames, snaps = [], []
+    frames, snaps, notes = [], [], []
     snap_steps = round(snapshot_every * 50) if snapshot_every else 0
     for k in range(env.max_steps):
         action = np.asarray(controller(env, obs), np.float32)
@@ -89,6 +104,7 @@ def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: 
             frames.append({**obs, "action.motion_token": action})
         if snap_steps and k % snap_steps == 0:
             snaps.append(env.render_overview())
+            notes.append({"t": round(env.time, 2), "touched": touched_devices(env)})
         obs = env.step(action)
         if on_step is not None:
             on_step(k)
@@ -97,4 +113,4 @@ def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: 
     result = env.task.evaluate(env)
     return EpisodeRecord(seed, env.params, result, env.step_index, frames,
                          np.asarray(env.skin_times) if keep_frames else None,
-                         env.skin_frames if keep_frames else None, snaps)
+                         env.skin_frames if keep_frames else None, snaps, notes)

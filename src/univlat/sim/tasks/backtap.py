@@ -9,7 +9,8 @@ Success (paper): stable motion, forward movement within 1 s of contact and stop 
 release, in a 30 s rollout. Measured here: still before the first contact; in every contact
 window, mean forward speed >= 0.15 m/s from 1 s after onset to release; in every release window,
 mean speed < 0.05 m/s and peak < 0.12 m/s from 1 s after release; lateral drift < 0.3 m and
-heading change < 0.3 rad throughout.
+heading change < 0.3 rad throughout. `self.events` lists the presses and releases (time [s],
+name), so skin traces and figures can mark them.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ class BackTapWalking(Task):
     instruction = ("Walk forward while you feel continuous contact or pushing on your back, and "
                    "stop when the contact is released.")
     duration_s = 30.0
+    overview_azimuth = 50.0  # from behind: the palm on the back in view
 
     def sample(self, rng: np.random.Generator) -> dict[str, Any]:
         touches = int(rng.integers(1, 5))
@@ -63,6 +65,9 @@ class BackTapWalking(Task):
         self.log_t: list[float] = []
         self.log_x: list[np.ndarray] = []
         self.log_contact: list[float] = []
+        # the person's script, for skin traces and figures: when each press starts and ends
+        self.events: list[tuple[float, str]] = [
+            e for a, b in params["windows"] for e in ((a, "press"), (b, "release"))]
 
     def pressing(self, t: float) -> bool:
         return any(a <= t < b for a, b in self.params["windows"])

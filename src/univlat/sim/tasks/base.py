@@ -51,6 +51,9 @@ class Task(ABC):
     instruction: str = ""
     duration_s: float = 30.0
     stage_names: tuple[str, ...] = ()
+    # where image strips look from (degrees around the robot; 100: its left side), so the
+    # touched part of the garment and the toucher are in view
+    overview_azimuth: float = 100.0
 
     @abstractmethod
     def sample(self, rng: np.random.Generator) -> dict[str, Any]:
