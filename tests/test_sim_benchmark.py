@@ -42,7 +42,7 @@ def test_benchmark_runs_on_the_experiment_runner(monkeypatch, tmp_path):
     asked = []
 
     def evaluate(ckpt, out, settings, on_episode):
-        asked.append((settings.traces, list(settings.seeds)))
+        asked.append((settings.traces, settings.trace_first, list(settings.seeds)))
         for seed in settings.seeds:
             on_episode({"seed": seed, "success": "univlat" in str(ckpt), "reason": "ok"})
 
@@ -50,7 +50,8 @@ def test_benchmark_runs_on_the_experiment_runner(monkeypatch, tmp_path):
     s = BenchmarkSettings(out_dir=tmp_path, variants=("no_tactile", "univlat"),
                           eval_episodes=3, progress=False)
     records = run_benchmark(s)
-    assert len(records) == 6 and asked[0] == (False, [100000, 100001, 100002])
+    # two rollouts per variant keep their skin trace, for the report's figures
+    assert len(records) == 6 and asked[0] == (True, 2, [100000, 100001, 100002])
     table = (tmp_path / "results.md").read_text()
     assert "| Back-Tap Walking | 0 % (0/3) [0-56] | 100 % (3/3) [44-100] |" in table
     assert json.loads((tmp_path / "results.json").read_text())["settings"]["steps"] == 3600
@@ -68,3 +69,9 @@ def test_resume_refuses_a_dataset_recorded_with_other_settings(tmp_path):
     check_recording(data, "backtap", 16)  # the same settings: reused
     with pytest.raises(ValueError, match=r"holds 16 demonstrations.*asks for 12"):
         check_recording(data, "backtap", 12)
+    # another recording seed is another dataset (a file from before seeds were noted: 0)
+    with pytest.raises(ValueError, match=r"from recording seed 0.*from seed 1"):
+        check_recording(data, "backtap", 16, seed=1)
+    (data / "meta" / "sim_recording.json").write_text(json.dumps({"task": "backtap",
+                                                                  "kept": 16, "seed": 1}))
+    check_recording(data, "backtap", 16, seed=1)

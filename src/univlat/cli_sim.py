@@ -52,7 +52,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from univlat.eval.benchmark import BenchmarkSettings, format_success_table, run_benchmark
 
     kw = {"out_dir": Path(args.out), "workers": args.workers, "progress": not args.quiet}
-    for key in ("tasks", "variants", "demos", "eval_episodes", "steps", "batch_size"):
+    for key in ("tasks", "variants", "demos", "eval_episodes", "steps", "batch_size",
+                "record_seed"):
         value = getattr(args, key)
         if value is not None:
             kw[key] = tuple(value) if isinstance(value, list) else value
@@ -125,6 +126,9 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     add_scale_options(b)
     b.add_argument("--workers", type=bounded_int(1), default=2,
                    help="parallel simulator processes")
+    b.add_argument("--record-seed", type=bounded_int(0), default=None,
+                   help="first expert seed of the recorded demonstrations (default 0); the "
+                   "verdict's spread over recordings is measured with it")
     b.add_argument("--quiet", action="store_true", help="no progress bars")
     b.set_defaults(func=cmd_bench)
     return ssub

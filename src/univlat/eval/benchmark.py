@@ -41,6 +41,8 @@ class BenchmarkSettings:
     # rollouts per variant that keep their skin trace, for the report's contact-dynamics plot
     # and body maps (a trace is ~1 MB)
     trace_episodes: int = 2
+    record_seed: int = 0  # the demonstrations' first expert seed (the verdict's spread over it
+    # is in the README)
     timings: dict[str, float] = field(default_factory=dict)
 
     @classmethod
@@ -56,7 +58,7 @@ def run_benchmark(s: BenchmarkSettings) -> list[dict[str, Any]]:
         tasks=s.tasks, variants=s.variants, seeds=(s.seed,), episodes=s.eval_episodes,
         out_dir=s.out_dir, demos=s.demos, steps=s.steps, batch_size=s.batch_size, lr=s.lr,
         preset=s.preset, backbone=s.backbone, workers=s.workers, progress=s.progress,
-        traces=True, trace_episodes=s.trace_episodes)
+        traces=True, trace_episodes=s.trace_episodes, record_seed=s.record_seed)
     records = [r for r in run_experiment(exp).read()
                if r["task"] in s.tasks and r["variant"] in s.variants and r["seed"] == s.seed]
     s.timings.update(exp.timings)

@@ -58,6 +58,7 @@ class ExperimentSettings:
     workers: int = 2
     traces: bool = True  # raw skin + events per rollout, for contact-dynamics plots
     trace_episodes: int | None = None  # with traces: only the first N rollouts per cell
+    record_seed: int = 0  # first expert episode seed of the demonstrations
     progress: bool = True
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -80,13 +81,14 @@ class ExperimentSettings:
         return cls(cells=tuple(cells), **{**base, **kw})
 
 
-def record_or_reuse(data: Path, task: str, demos: int, workers: int, progress: bool) -> Path:
+def record_or_reuse(data: Path, task: str, demos: int, workers: int, progress: bool,
+                    seed: int = 0) -> Path:
     from univlat.sim.record import RecordSettings, check_recording, record_dataset
 
     if (data / "meta" / "info.json").exists():
-        check_recording(data, task, demos)
+        check_recording(data, task, demos, seed)
     else:
-        record_dataset(data, RecordSettings(task=task, episodes=demos, seed=0,
+        record_dataset(data, RecordSettings(task=task, episodes=demos, seed=seed,
                                             workers=workers, progress=progress))
     return data
 
@@ -135,7 +137,8 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
             log.info("%s: every rollout already in %s", task, results.path)
             continue
         t0 = time.time()
-        data = record_or_reuse(s.out_dir / "data" / task, task, s.demos, s.workers, s.progress)
+        data = record_or_reuse(s.out_dir / "data" / task, task, s.demos, s.workers, s.progress,
+                               s.record_seed)
         s.timings[f"{task}/record"] = round(time.time() - t0, 1)
         inputs: dict[str, tuple] = {}  # per backbone kind: episodes + normaliser
         for cell in todo:

@@ -155,21 +155,23 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
         raise
     finally:
         bar.close()
-    summary = {"task": s.task, "kept": len(kept), "rejected": rejected,
+    summary = {"task": s.task, "seed": s.seed, "kept": len(kept), "rejected": rejected,
                "episodes": kept, "layout": jq_garment().name,
                "episode_events": [k["events"] for k in kept]}  # in dataset episode order
     (out / "meta" / "sim_recording.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
-def check_recording(data: Path, task: str, demos: int) -> None:
+def check_recording(data: Path, task: str, demos: int, seed: int = 0) -> None:
     """A dataset left by an earlier run is reused only if it holds what this run asks for."""
     meta = data / "meta" / "sim_recording.json"
     if not meta.exists():
         raise ValueError(f"{data}: exists but was not recorded by `univlat sim record` "
                          f"(no {meta.name}); use another --out")
     rec = json.loads(meta.read_text())
-    if rec.get("task") != task or rec.get("kept") != demos:
+    held = rec.get("seed", 0)  # recordings from before the seed was noted used 0
+    if rec.get("task") != task or rec.get("kept") != demos or held != seed:
         raise ValueError(f"{data}: holds {rec.get('kept')} demonstrations of "
-                         f"{rec.get('task')!r}, this run asks for {demos} of {task!r}; use "
-                         f"another --out or the same --demos")
+                         f"{rec.get('task')!r} from recording seed {held}, this run asks for "
+                         f"{demos} of {task!r} from seed {seed}; use another --out or the "
+                         "same --demos and --record-seed")
