@@ -217,3 +217,25 @@ def test_the_strip_tells_the_episode(tmp_path):
     assert (border == orange).all() and not (img[30 + 30, 0] == orange).all()
     assert (img[30 + 30, 160] != orange).any()  # the third tile: no touch, no outline
     assert img[:30, :200].max() > 100  # the header's text
+
+
+def test_the_chunked_expert_decides_once_per_chunk():
+    from types import SimpleNamespace
+
+    from univlat.sim.rollout import ChunkedExpertController
+
+    calls = []
+
+    def expert(env):
+        calls.append(env.step_index)
+        return np.full(64, env.step_index, np.float32)
+
+    env = SimpleNamespace(step_index=0, task=SimpleNamespace(expert=expert))
+    ctrl = ChunkedExpertController(execute=4)
+    ctrl.reset(env, 0)
+    played = []
+    for k in range(10):
+        env.step_index = k
+        played.append(float(ctrl(env, {})[0]))
+    assert calls == [0, 4, 8]  # decisions at chunk starts only
+    assert played == [0, 0, 0, 0, 4, 4, 4, 4, 8, 8]  # held through each chunk

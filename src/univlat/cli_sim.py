@@ -92,8 +92,9 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
 
     e = ssub.add_parser("eval", help="closed-loop success rate of a checkpoint (or of a "
                         "built-in controller: expert, stand, walk, random)", formatter_class=fmt)
-    e.add_argument("--policy", required=True, help="checkpoint directory or expert|stand|walk|"
-                   "random")
+    e.add_argument("--policy", required=True, help="checkpoint directory or expert|"
+                   "expert-chunked|stand|walk|random (expert-chunked: the expert deciding once "
+                   "per --execute tokens, as a policy plays its chunks)")
     e.add_argument("--task", required=True, choices=TASK_NAMES, help="which task to run")
     e.add_argument("--episodes", type=bounded_int(1), default=10, help="closed-loop rollouts")
     e.add_argument("--seed", type=int, default=100_000, help="first evaluation seed")

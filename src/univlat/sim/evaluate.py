@@ -24,7 +24,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 log = logging.getLogger(__name__)
-BUILTIN = ("expert", "stand", "walk", "random")
+BUILTIN = ("expert", "expert-chunked", "stand", "walk", "random")
 EVAL_SEED = 100_000  # evaluation seeds never overlap recording seeds (0, 1, ...)
 
 
@@ -53,10 +53,16 @@ _WORKER: dict[str, Any] = {}
 
 
 def _controller(policy: str, execute: int):
-    from univlat.sim.rollout import ExpertController, trivial_controllers
+    from univlat.sim.rollout import (
+        ChunkedExpertController,
+        ExpertController,
+        trivial_controllers,
+    )
 
     if policy == "expert":
         return ExpertController()
+    if policy == "expert-chunked":
+        return ChunkedExpertController(execute)
     if policy in BUILTIN:
         return trivial_controllers()[policy]
     import torch

@@ -29,6 +29,24 @@ class ExpertController:
         return env.task.expert(env)
 
 
+class ChunkedExpertController:
+    """The expert acting at a policy's decision rate: it decides at the start of every chunk of
+    `execute` control steps and its token is held through the chunk (a policy plays its chunk
+    open-loop the same way). Whether a task's expert still succeeds so tells whether the task
+    tolerates chunked execution at all (issue 14's first question)."""
+
+    def __init__(self, execute: int = 16) -> None:
+        self.execute = execute
+
+    def reset(self, env: G1SkinEnv, seed: int) -> None:
+        self.token: np.ndarray | None = None
+
+    def __call__(self, env: G1SkinEnv, obs: dict[str, Any]) -> np.ndarray:
+        if self.token is None or env.step_index % self.execute == 0:
+            self.token = np.asarray(env.task.expert(env), np.float32)
+        return self.token
+
+
 class ConstantController:
     def __init__(self, token: np.ndarray) -> None:
         self.token = np.asarray(token, np.float32)
