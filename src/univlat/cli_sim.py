@@ -100,8 +100,9 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     e.add_argument("--seed", type=int, default=100_000, help="first evaluation seed")
     e.add_argument("--workers", type=bounded_int(1), default=2,
                    help="parallel simulator processes")
-    e.add_argument("--execute", type=bounded_int(1), default=16,
-                   help="tokens played per predicted chunk")
+    e.add_argument("--execute", type=bounded_int(1), default=None,
+                   help="tokens played per predicted chunk (default: the task's: 16, Hugging "
+                   "2, Cleanup 8, the most at which its expert deciding per chunk succeeds)")
     e.add_argument("--camera-size", type=size_arg, default=(64, 64), metavar="HxW",
                    help="size of each camera view (the checkpoint's training size)")
     e.add_argument("--out", default=None, help="log directory (default: runs/eval/TASK/POLICY)")

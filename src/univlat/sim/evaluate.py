@@ -34,7 +34,7 @@ class EvalSettings:
     episodes: int = 10
     seed: int = EVAL_SEED
     workers: int = 2
-    execute: int = 16  # tokens played per predicted chunk
+    execute: int | None = None  # tokens played per predicted chunk (None: the task's own)
     camera_size: tuple[int, int] = (64, 64)
     strip_every_s: float = 3.0  # snapshot period of the image strip (first episode)
     progress: bool = True
@@ -74,11 +74,17 @@ def _controller(policy: str, execute: int):
     return PolicyController(ChunkPredictor.from_checkpoint(policy), execute=execute)
 
 
+def _task_execute(task: str) -> int:
+    from univlat.sim.tasks import make_task
+
+    return make_task(task).execute_tokens
+
+
 def _init_worker(policy: str, s: EvalSettings) -> None:
     from univlat.sim.env import G1SkinEnv, SimSettings
     from univlat.sim.tasks import make_task
 
-    _WORKER["controller"] = _controller(policy, s.execute)
+    _WORKER["controller"] = _controller(policy, s.execute or _task_execute(s.task))
     _WORKER["env"] = G1SkinEnv(make_task(s.task), SimSettings(camera_size=s.camera_size))
 
 
@@ -199,6 +205,7 @@ def evaluate(policy: str, out_dir: str | Path, s: EvalSettings,
         for r in ordered:
             f.write(json.dumps(r) + "\n")
     summary = {"task": s.task, "policy": policy, "episodes": len(ordered),
+               "execute": s.execute or _task_execute(s.task),
                "successes": int(sum(r["success"] for r in ordered)),
                "success_rate": float(np.mean([r["success"] for r in ordered])),
                "stage_score": 100.0 * float(np.mean([r["stage_score"] for r in ordered])),

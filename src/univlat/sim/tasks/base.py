@@ -54,6 +54,10 @@ class Task(ABC):
     # where image strips look from (degrees around the robot; 100: its left side), so the
     # touched part of the garment and the toucher are in view
     overview_azimuth: float = 100.0
+    # tokens a policy plays open-loop per predicted chunk on this task: the most at which the
+    # task's own expert, deciding only at chunk starts, still meets the criteria (measured with
+    # `sim eval --policy expert-chunked --execute N`; see BENCHMARKS.md, "Task audit")
+    execute_tokens: int = 16
 
     @abstractmethod
     def sample(self, rng: np.random.Generator) -> dict[str, Any]:

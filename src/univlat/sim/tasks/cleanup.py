@@ -238,6 +238,7 @@ class ComposedCleanup(Task):
                    "lower table using your forearm. Then pick up the box by hugging it with both "
                    "arms, carry it to the black trash bin, and throw the entire box into the bin.")
     duration_s = 180.0
+    execute_tokens = 8  # with decisions held 16 tokens the two-arm lift never holds the box
     stage_names = ("sweep", "lift", "carry")
 
     # ------------------------------------------------------------ randomisation and scene

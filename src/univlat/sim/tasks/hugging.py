@@ -113,6 +113,9 @@ class HumanRobotHugging(Task):
     name = "hugging"
     instruction = "Walk up to the person, gently hug them, hold briefly, and release."
     duration_s = 30.0
+    # the embrace is force feedback: with decisions held 4 tokens the arms do not settle in
+    # time, with 8 or more they squeeze past 60 N
+    execute_tokens = 2
     stage_names = ("embrace", "gentle", "smooth", "release", "stand")
 
     def __init__(self, participants: tuple[int, ...] = (0, 1)) -> None:
