@@ -143,3 +143,45 @@ def test_two_bases_of_one_kind_are_refused(tmp_path):
     bases = (make_tiny_pi05(tmp_path / "a", "openpi"), make_tiny_pi05(tmp_path / "b", "lerobot"))
     with pytest.raises(ConfigError, match="one checkpoint per backbone"):
         E.run_experiment(E.ExperimentSettings.quick(bases=bases, out_dir=tmp_path / "exp"))
+
+
+def test_medium_profile_is_all_tasks_with_a_spread_and_the_ablations():
+    s = E.ExperimentSettings.medium()
+    main = [c for c in s.cells if c.variant in E.MAIN_VARIANTS and c.seed == 42]
+    spread = [c for c in s.cells if c.seed == 43]
+    abl = [c for c in s.cells if c.variant not in E.MAIN_VARIANTS]
+    assert len(main) == 5 * 4 and {c.task for c in main} == set(E.ALL_TASKS)
+    assert {c.task for c in spread} == {"backtap", "sweeping"} and len(spread) == 2 * 4
+    assert {c.task for c in abl} == {"sweeping", "backtap"} and len(abl) == 2 * 3
+    assert len(s.cells) == 34 and all(c.episodes == 10 for c in s.cells)
+    assert (s.demos, s.steps, s.batch_size) == (20, 3600, 16)
+
+
+def test_an_interrupted_training_run_resumes_from_its_last_checkpoint(monkeypatch, tmp_path):
+    from univlat.config import make_config
+
+    seen = []
+    monkeypatch.setattr(E, "train_policy", lambda cfg, ds, norm, run: seen.append(run))
+    monkeypatch.setattr(E, "WindowDataset", lambda *a, **k: None)
+    cfg = make_config("tiny", "univlat", **{"optim.steps": 3600})
+    E.train_or_reuse(cfg, lambda: ([], None), tmp_path, False)
+    assert seen[-1].save_every == 600 and seen[-1].keep_last == 1 and not seen[-1].resume
+    from univlat.model.checkpoint_io import WEIGHTS
+
+    (tmp_path / "checkpoint-0001200").mkdir()  # the run stopped after its second save
+    (tmp_path / "checkpoint-0001200" / WEIGHTS).write_bytes(b"")
+    E.train_or_reuse(cfg, lambda: ([], None), tmp_path, False)
+    assert seen[-1].resume
+    (tmp_path / "checkpoint-0003600").mkdir()  # finished: reused, nothing trains
+    E.train_or_reuse(cfg, lambda: ([], None), tmp_path, False)
+    assert len(seen) == 2
+
+
+def test_the_progress_line_says_what_remains_and_when_it_ends():
+    eta = E.Eta(["a", "b", "c", "d"])
+    eta.t0 = 1000.0
+    assert eta.finish("backtap/embedded/no_tactile/seed42", now=1300.0) == (
+        "experiment: 1/4 cells done (backtap/embedded/no_tactile/seed42); 3 left, ETA 15 min")
+    eta.finish("x", now=1600.0)
+    eta.finish("y", now=1900.0)
+    assert eta.finish("z", now=5000.0) == "experiment: all 4 cells done in 1 h 07 min"

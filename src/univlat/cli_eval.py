@@ -32,9 +32,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         s = ExperimentSettings.quick(**matrix, **kw)
     else:
         if args.variants:
-            raise SystemExit("univlat experiment: --variants applies to --profile quick; the "
-                             "full profile runs the paper's matrix")
-        s = ExperimentSettings.full(**matrix, **kw)
+            raise SystemExit(f"univlat experiment: --variants applies to --profile quick; the "
+                             f"{args.profile} profile runs its own matrix")
+        make = ExperimentSettings.full if args.profile == "full" else ExperimentSettings.medium
+        s = make(**matrix, **kw)
     results = run_experiment(s)
     print(f"timings (s): {json.dumps(s.timings)}")
     datasets = sorted(p for p in (s.out_dir / "data").glob("*") if p.is_dir())
@@ -94,9 +95,12 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     fmt = HelpFormatter
     e = sub.add_parser("experiment", help="tasks x variants x seeds: demonstrations, training, "
                        "closed-loop rollouts (resumable), then the report", formatter_class=fmt)
-    e.add_argument("--profile", default="quick", choices=["quick", "full"],
-                   help="quick: Back-Tap, 3 variants, 10 rollouts (CPU, ~16 min); full: the "
-                   "paper's matrix (5 tasks x 4 variants x 20, ablations x 10, DP baseline)")
+    e.add_argument("--profile", default="quick", choices=["quick", "medium", "full"],
+                   help="quick: Back-Tap, 3 variants, 10 rollouts (CPU, ~16 min); medium: 5 "
+                   "tasks x 4 variants x 10, a second seed on Back-Tap and Sweeping, the "
+                   "ablations on both (a few hours on 2 CPU cores; not yet run end to end); "
+                   "full: the paper's matrix (5 tasks x 4 variants x 20, ablations x 10, DP "
+                   "baseline; for a GPU box)")
     e.add_argument("--out", default="runs/experiment", help="output directory (resumes)")
     e.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=None,
                    help="tasks (default: the profile's)")

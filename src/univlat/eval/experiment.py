@@ -24,6 +24,7 @@ from univlat.data.windows import WindowDataset
 from univlat.eval.results import ResultsLog, rollout_key
 from univlat.eval.tables import ABLATION_VARIANTS, MAIN_VARIANTS
 from univlat.model.backbone import build_backbone
+from univlat.model.checkpoint_io import latest_checkpoint
 from univlat.sim.evaluate import EVAL_SEED, EvalSettings, evaluate
 from univlat.tactile.layout import jq_garment
 from univlat.train.inputs import layout_overrides, lerobot_training_inputs
@@ -69,6 +70,21 @@ class ExperimentSettings:
         return cls(cells=cells, **kw)
 
     @classmethod
+    def medium(cls, tasks=ALL_TASKS, seeds=(42,), episodes: int = 10,
+               spread_tasks: tuple[str, ...] = ("backtap", "sweeping"), spread_seed: int = 43,
+               **kw: Any) -> ExperimentSettings:
+        """All five tasks x the four main variants at 10 rollouts, a second training seed on
+        Back-Tap and Sweeping (the spread), and the three ablations on Sweeping and Back-Tap:
+        a few hours on 2 CPU cores, resumable at every stage."""
+        cells = [Cell(t, v, s, episodes) for t in tasks for v in MAIN_VARIANTS for s in seeds]
+        cells += [Cell(t, v, spread_seed, episodes) for t in spread_tasks if t in tasks
+                  for v in MAIN_VARIANTS if spread_seed not in seeds]
+        cells += [Cell(t, v, s, episodes) for t in ("sweeping", "backtap") if t in tasks
+                  for v in ABLATION_VARIANTS if v not in MAIN_VARIANTS for s in seeds]
+        base = {"demos": 20, "steps": 3600, "batch_size": 16}
+        return cls(cells=tuple(cells), **{**base, **kw})
+
+    @classmethod
     def full(cls, tasks=ALL_TASKS, seeds=(42,), episodes: int = 20, ablation_episodes: int = 10,
              baseline: bool = True, **kw: Any) -> ExperimentSettings:
         cells = [Cell(t, v, s, episodes) for t in tasks for v in MAIN_VARIANTS for s in seeds]
@@ -93,18 +109,29 @@ def record_or_reuse(data: Path, task: str, demos: int, workers: int, progress: b
     return data
 
 
+def interim_every(steps: int) -> int:
+    """Checkpoint period of an experiment's training run: six times per run, so an
+    interrupted run resumes from at most a sixth of its steps back."""
+    return max(1, -(-steps // 6))
+
+
+def run_settings(run_dir: Path, steps: int, progress: bool) -> RunSettings:
+    """Save every sixth of the run (the last one kept); resume when a checkpoint is there."""
+    return RunSettings(out_dir=run_dir, log_every=50, save_every=interim_every(steps),
+                       keep_last=1, progress=progress, tensorboard=False,
+                       resume=latest_checkpoint(run_dir) is not None)
+
+
 def train_or_reuse(cfg, inputs, run_dir: Path, progress: bool) -> Path:
     """Train `cfg` on inputs() = (episodes, normaliser) into run_dir; reuse its final
-    checkpoint (then the inputs are never loaded)."""
+    checkpoint (then the inputs are never loaded); resume an interrupted run."""
     ckpt = run_dir / f"checkpoint-{cfg.optim.steps:07d}"
     if not ckpt.exists():
         episodes, normalizer = inputs()
         dataset = WindowDataset(episodes, history=cfg.tactile.history,
                                 horizon=cfg.prediction.horizon, chunk=cfg.head.action_horizon,
                                 normalizer=normalizer)
-        train_policy(cfg, dataset, normalizer,
-                     RunSettings(out_dir=run_dir, log_every=50, save_every=cfg.optim.steps,
-                                 keep_last=1, progress=progress, tensorboard=False))
+        train_policy(cfg, dataset, normalizer, run_settings(run_dir, cfg.optim.steps, progress))
     return ckpt
 
 
@@ -130,6 +157,10 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
     done = results.done_keys()
     layout = jq_garment()
     start = time.time()
+    eta = Eta([(c, b) for c in s.cells for b, _ in _runs_of(c, s)
+               if any(_key(c, b, e) not in done for e in _episode_seeds(c))])
+    log.info("experiment: %d of %d cells to run (the rest are in %s)", eta.total,
+             sum(len(_runs_of(c, s)) for c in s.cells), results.path)
     for task in dict.fromkeys(c.task for c in s.cells):
         cells = [c for c in s.cells if c.task == task]
         todo = [c for c in cells if _missing(c, s, done)]
@@ -156,6 +187,7 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
                     ckpt = _train_on_base(cell, base, s, data, layout, run_dir)
                 label = f"{task}/{backbone}/{cell.variant}/seed{cell.seed}"
                 s.timings[f"{label}/train"] = round(time.time() - t0, 1)
+                eta.start(label)
                 seeds = [e for e in _episode_seeds(cell) if _key(cell, backbone, e) not in done]
                 t0 = time.time()
                 evaluate(str(ckpt), s.out_dir / "eval" / run_dir.relative_to(s.out_dir / "runs"),
@@ -165,8 +197,37 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
                          on_episode=lambda row, c=cell, k=backbone, p=ckpt: results.append(
                              rollout_record(c, k, p, row)))
                 s.timings[f"{label}/eval"] = round(time.time() - t0, 1)
+                eta.finish(label)
     s.timings["total"] = round(time.time() - start, 1)
     return results
+
+
+class Eta:
+    """One progress line per cell: what is done, what remains, and when it should end (the
+    mean time of the cells run so far in this process times the cells left)."""
+
+    def __init__(self, todo: list) -> None:
+        self.total, self.done, self.t0 = len(todo), 0, time.time()
+
+    def start(self, label: str) -> None:
+        log.info("experiment: %s trained; rolling out (%d of %d cells left)", label,
+                 self.total - self.done, self.total)
+
+    def finish(self, label: str, now: float | None = None) -> str:
+        self.done += 1
+        now = time.time() if now is None else now
+        left = self.total - self.done
+        per = (now - self.t0) / self.done
+        line = (f"experiment: {self.done}/{self.total} cells done ({label}); {left} left, "
+                f"ETA {_clock(per * left)}" if left else
+                f"experiment: all {self.total} cells done in {_clock(now - self.t0)}")
+        log.info(line)
+        return line
+
+
+def _clock(seconds: float) -> str:
+    m = round(seconds / 60)
+    return f"{m // 60} h {m % 60:02d} min" if m >= 60 else f"{m} min"
 
 
 def _runs_of(cell: Cell, s: ExperimentSettings) -> list[tuple[str, Path | None]]:
@@ -222,8 +283,7 @@ def _train_on_base(cell: Cell, base: Path, s: ExperimentSettings, data: Path, la
                            embodiment=s.embodiment, cache_dir=s.out_dir / "cache",
                            progress=s.progress)
     train_policy(run.model.cfg, run.dataset, run.normalizer,
-                 RunSettings(out_dir=run_dir, log_every=50, save_every=s.steps, keep_last=1,
-                             progress=s.progress, tensorboard=False), model=run.model)
+                 run_settings(run_dir, s.steps, s.progress), model=run.model)
     return ckpt
 
 
