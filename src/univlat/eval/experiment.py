@@ -13,6 +13,7 @@ baseline, whose chunks the validity check screens as on the robot).
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -238,6 +239,7 @@ def _runs_of(cell: Cell, s: ExperimentSettings) -> list[tuple[str, Path | None]]
     return [(_base_label(base), base) for base in s.bases]
 
 
+@functools.cache  # asked for every cell and rollout key: read each once
 def _base_label(base: Path) -> str:
     from univlat.train.base import base_kind
 
