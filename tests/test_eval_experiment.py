@@ -17,7 +17,7 @@ def fake_pipeline(monkeypatch, tmp_path):
     that reports each episode through the runner's callback, and can be interrupted."""
     calls = {"record": 0, "encode": 0, "train": [], "eval": [], "stop_after": None}
 
-    def record(data, task, demos, workers, progress, seed=0):
+    def record(data, task, demos, workers, progress, seed=0, dart_noise=0.0):
         calls["record"] += 1
         return data
 

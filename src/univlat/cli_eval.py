@@ -13,7 +13,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     kw = {"out_dir": Path(args.out), "workers": args.workers, "progress": not args.quiet,
           "traces": not args.no_traces}
-    for key in ("demos", "steps", "batch_size", "lr"):
+    for key in ("demos", "steps", "batch_size", "lr", "record_seed", "dart_noise"):
         if getattr(args, key) is not None:
             kw[key] = getattr(args, key)
     if args.base:
@@ -120,6 +120,11 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
                    "and the report compares the backbones (default: the embedded stand-in)")
     e.add_argument("--embodiment", default="unitree_g1_sonic",
                    help="GR00T: the embodiment tag of --base whose projector row is read")
+    e.add_argument("--record-seed", type=bounded_int(0), default=None,
+                   help="first expert seed of the recorded demonstrations (default 0)")
+    e.add_argument("--dart-noise", type=finite_float(0.0), default=None, metavar="SIGMA",
+                   help="record DART recovery demonstrations: noise of this std (command "
+                   "units) in what the expert executes, its clean decision recorded (default 0)")
     e.add_argument("--workers", type=bounded_int(1), default=2, help="parallel rollout processes")
     e.add_argument("--no-traces", action="store_true", help="do not keep per-rollout skin "
                    "traces (no contact-dynamics plots or body maps)")

@@ -14,7 +14,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     summary = record_dataset(args.out, RecordSettings(
         task=args.task, episodes=args.episodes, seed=args.seed, workers=args.workers,
-        camera_size=args.camera_size, codec=args.codec, progress=not args.quiet))
+        camera_size=args.camera_size, codec=args.codec, progress=not args.quiet,
+        dart_sigma=args.dart_noise, dart_tau=args.dart_tau))
     print(f"{args.out}: {summary['kept']} demonstrations of {args.task} "
           f"({len(summary['rejected'])} expert failures skipped)")
     return 0
@@ -29,13 +30,36 @@ def cmd_eval(args: argparse.Namespace) -> int:
     out = Path(args.out or f"runs/eval/{args.task}/{Path(args.policy).name}")
     summary = evaluate(policy, out, EvalSettings(
         task=args.task, episodes=args.episodes, seed=args.seed, workers=args.workers,
-        execute=args.execute, camera_size=args.camera_size, progress=not args.quiet))
+        execute=args.execute, camera_size=args.camera_size, progress=not args.quiet,
+        dart_noise=args.dart_noise))
     print(f"{args.task} / {args.policy}: success {summary['successes']}/{summary['episodes']} "
           f"({100 * summary['success_rate']:.0f} %), stage score {summary['stage_score']:.1f}")
     for reason in summary["failure_reasons"]:
         print(f"  failure: {reason}")
     print(f"log: {out / 'episodes.jsonl'}" + (f", strip: {summary['strip']}"
                                              if "strip" in summary else ""))
+    return 0
+
+
+def cmd_drift(args: argparse.Namespace) -> int:
+    from univlat.eval.drift import (
+        demo_pose_tracks,
+        demo_states,
+        drift_report,
+        format_drift,
+        plot_drift,
+        rollout_states,
+    )
+
+    rollouts = rollout_states(args.eval)
+    if not rollouts:
+        raise SystemExit(f"{args.eval}: no rollout traces with states (traces/episode_*.npz "
+                         "holding 'state'); evaluate with traces, e.g. `univlat experiment`")
+    rep = drift_report(demo_states(args.data), rollouts, demo_pose_tracks(args.data),
+                       hold_s=args.hold)
+    print(format_drift(rep))
+    out = Path(args.out or Path(args.eval) / "drift.png")
+    print(f"figure: {plot_drift(rep, out, args.title or f'{Path(args.eval).name}: state drift')}")
     return 0
 
 
@@ -87,14 +111,21 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     r.add_argument("--camera-size", type=size_arg, default=(64, 64), metavar="HxW",
                    help="size of each of the two head-camera views")
     r.add_argument("--codec", default="libsvtav1", help="video codec (libsvtav1, libx264)")
+    r.add_argument("--dart-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="DART recovery demonstrations: the expert executes its decision plus "
+                   "slowly varying noise of this std (command units, each in [-1, 1]; e.g. "
+                   "0.05) while its clean decision is recorded (0: the expert as it is)")
+    r.add_argument("--dart-tau", type=float, default=0.5, metavar="S",
+                   help="correlation time of the DART noise (s)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_record)
 
     e = ssub.add_parser("eval", help="closed-loop success rate of a checkpoint (or of a "
                         "built-in controller: expert, stand, walk, random)", formatter_class=fmt)
     e.add_argument("--policy", required=True, help="checkpoint directory or expert|"
-                   "expert-chunked|stand|walk|random (expert-chunked: the expert deciding once "
-                   "per --execute tokens, as a policy plays its chunks)")
+                   "expert-chunked|expert-dart|stand|walk|random (expert-chunked: the expert "
+                   "deciding once per --execute tokens, as a policy plays its chunks; "
+                   "expert-dart: the expert under --dart-noise, as a DART recording runs it)")
     e.add_argument("--task", required=True, choices=TASK_NAMES, help="which task to run")
     e.add_argument("--episodes", type=bounded_int(1), default=10, help="closed-loop rollouts")
     e.add_argument("--seed", type=int, default=100_000, help="first evaluation seed")
@@ -105,9 +136,24 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
                    "2, Cleanup 8, the most at which its expert deciding per chunk succeeds)")
     e.add_argument("--camera-size", type=size_arg, default=(64, 64), metavar="HxW",
                    help="size of each camera view (the checkpoint's training size)")
+    e.add_argument("--dart-noise", type=float, default=0.05, metavar="SIGMA",
+                   help="expert-dart: noise std in command units")
     e.add_argument("--out", default=None, help="log directory (default: runs/eval/TASK/POLICY)")
     e.add_argument("--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=cmd_eval)
+
+    d = ssub.add_parser("drift", help="where rollouts leave the demonstrations' state "
+                        "distribution: distance of each rollout frame's proprio to the nearest "
+                        "demonstration frame, against the demonstrations' own spread; a table "
+                        "and a figure", formatter_class=fmt)
+    d.add_argument("--data", required=True, help="the demonstrations (a LeRobot dataset)")
+    d.add_argument("--eval", required=True, help="an evaluation directory with traces "
+                   "(episodes.jsonl, traces/episode_*.npz)")
+    d.add_argument("--hold", type=float, default=1.0, metavar="S",
+                   help="a rollout leaves once above the threshold this long")
+    d.add_argument("--out", default=None, help="figure path (default: EVAL/drift.png)")
+    d.add_argument("--title", default=None, help="figure title")
+    d.set_defaults(func=cmd_drift)
 
     t = ssub.add_parser("tasks", help="list the tasks")
     t.set_defaults(func=cmd_tasks)

@@ -61,6 +61,7 @@ class ExperimentSettings:
     traces: bool = True  # raw skin + events per rollout, for contact-dynamics plots
     trace_episodes: int | None = None  # with traces: only the first N rollouts per cell
     record_seed: int = 0  # first expert episode seed of the demonstrations
+    dart_noise: float = 0.0  # DART noise std of the recording (0: the plain expert)
     progress: bool = True
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -99,14 +100,15 @@ class ExperimentSettings:
 
 
 def record_or_reuse(data: Path, task: str, demos: int, workers: int, progress: bool,
-                    seed: int = 0) -> Path:
+                    seed: int = 0, dart_noise: float = 0.0) -> Path:
     from univlat.sim.record import RecordSettings, check_recording, record_dataset
 
     if (data / "meta" / "info.json").exists():
-        check_recording(data, task, demos, seed)
+        check_recording(data, task, demos, seed, dart_noise)
     else:
         record_dataset(data, RecordSettings(task=task, episodes=demos, seed=seed,
-                                            workers=workers, progress=progress))
+                                            workers=workers, progress=progress,
+                                            dart_sigma=dart_noise))
     return data
 
 
@@ -170,7 +172,7 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
             continue
         t0 = time.time()
         data = record_or_reuse(s.out_dir / "data" / task, task, s.demos, s.workers, s.progress,
-                               s.record_seed)
+                               s.record_seed, s.dart_noise)
         s.timings[f"{task}/record"] = round(time.time() - t0, 1)
         inputs: dict[str, tuple] = {}  # per backbone kind: episodes + normaliser
         for cell in todo:

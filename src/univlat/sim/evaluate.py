@@ -24,7 +24,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 log = logging.getLogger(__name__)
-BUILTIN = ("expert", "expert-chunked", "stand", "walk", "random")
+BUILTIN = ("expert", "expert-chunked", "expert-dart", "stand", "walk", "random")
 EVAL_SEED = 100_000  # evaluation seeds never overlap recording seeds (0, 1, ...)
 
 
@@ -43,6 +43,7 @@ class EvalSettings:
     # with traces: only episodes whose seed is below seed + trace_first (None: all), so a
     # resumed run traces the same episodes
     trace_first: int | None = None
+    dart_noise: float = 0.05  # expert-dart: the DART noise std its recording would use
 
     def episode_seeds(self) -> list[int]:
         return list(self.seeds) if self.seeds is not None else [self.seed + i
@@ -52,15 +53,18 @@ class EvalSettings:
 _WORKER: dict[str, Any] = {}
 
 
-def _controller(policy: str, execute: int):
+def _controller(policy: str, execute: int, dart_noise: float = 0.05):
     from univlat.sim.rollout import (
         ChunkedExpertController,
+        DartExpertController,
         ExpertController,
         trivial_controllers,
     )
 
     if policy == "expert":
         return ExpertController()
+    if policy == "expert-dart":
+        return DartExpertController(dart_noise)
     if policy == "expert-chunked":
         return ChunkedExpertController(execute)
     if policy in BUILTIN:
@@ -84,7 +88,8 @@ def _init_worker(policy: str, s: EvalSettings) -> None:
     from univlat.sim.env import G1SkinEnv, SimSettings
     from univlat.sim.tasks import make_task
 
-    _WORKER["controller"] = _controller(policy, s.execute or _task_execute(s.task))
+    _WORKER["controller"] = _controller(policy, s.execute or _task_execute(s.task),
+                                        s.dart_noise)
     _WORKER["env"] = G1SkinEnv(make_task(s.task), SimSettings(camera_size=s.camera_size))
 
 
@@ -106,7 +111,8 @@ def _run(seed: int, snapshot_every: float, trace_dir: str | None) -> dict[str, A
     if events:
         row["events"] = events
     if trace_dir is not None:
-        row["trace"] = str(write_trace(Path(trace_dir) / f"episode_{seed}.npz", env, events))
+        row["trace"] = str(write_trace(Path(trace_dir) / f"episode_{seed}.npz", env, events,
+                                       rec.states, rec.base_poses))
     return {"row": row, "snapshots": rec.snapshots, "notes": rec.snapshot_notes}
 
 
@@ -114,12 +120,18 @@ def _traced(seed: int, s: EvalSettings) -> bool:
     return s.trace_first is None or seed < s.seed + s.trace_first
 
 
-def write_trace(path: Path, env: Any, events: list[list]) -> Path:
+def write_trace(path: Path, env: Any, events: list[list], states: np.ndarray | None = None,
+                base_poses: np.ndarray | None = None) -> Path:
     """The rollout's raw skin stream (100 Hz) and task events, for contact-dynamics plots and
     body maps: keys time (T,), tactile.<device> (T, C) uint8, events (JSON [[t, name]...]),
-    task (its name)."""
+    task (its name); with them, per 50 Hz control step the proprio the policy saw, state
+    (S, 46), and the true base pose, base_pose (S, 3), for `univlat sim drift`."""
     arrays = {"time": np.asarray(env.skin_times, np.float64), "events": json.dumps(events),
               "task": env.task.name}
+    if states is not None:
+        arrays["state"] = states
+    if base_poses is not None:
+        arrays["base_pose"] = base_poses
     for dev in env.skin_frames[0]:
         arrays[f"tactile.{dev}"] = np.stack([f[dev] for f in env.skin_frames])
     buf = io.BytesIO()

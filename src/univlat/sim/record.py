@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from univlat.data.lerobot import DatasetError, LeRobotWriter
 from univlat.sim.env import CONTROL_HZ, VIEW_NAMES, G1SkinEnv, SimSettings
-from univlat.sim.rollout import ExpertController, run_episode
+from univlat.sim.rollout import DartExpertController, ExpertController, run_episode
 from univlat.sim.tasks import make_task
 from univlat.tactile.layout import jq_garment
 from univlat.tactile.preprocess import latest_sample_index
@@ -44,15 +44,22 @@ class RecordSettings:
     max_attempts: int | None = None  # default: 2 x episodes
     progress: bool = True
     sim: dict[str, Any] = field(default_factory=dict)  # extra SimSettings fields
+    # DART: OU noise (std, in command units) added to what the expert executes while its clean
+    # decision is recorded; 0 records the expert as it is
+    dart_sigma: float = 0.0
+    dart_tau: float = 0.5
 
 
 def episode_arrays(task: str, seed: int, camera_size: tuple[int, int],
-                   sim: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run the expert once; per-frame arrays on the 50 Hz grid (skin resampled from 100 Hz by
-    latest sample, as the real recorder does), plus the verdict."""
+                   sim: dict[str, Any] | None = None, dart: tuple[float, float] = (0.0, 0.5)
+                   ) -> dict[str, Any]:
+    """Run the expert once (with DART noise (sigma, tau) if sigma > 0); per-frame arrays on
+    the 50 Hz grid (skin resampled from 100 Hz by latest sample, as the real recorder does),
+    plus the verdict."""
     env = G1SkinEnv(make_task(task), SimSettings(camera_size=camera_size, **(sim or {})))
+    controller = DartExpertController(*dart) if dart[0] > 0 else ExpertController()
     try:
-        rec = run_episode(env, ExpertController(), seed, keep_frames=True)
+        rec = run_episode(env, controller, seed, keep_frames=True)
     finally:
         env.close()
     frames = rec.frames
@@ -68,7 +75,18 @@ def episode_arrays(task: str, seed: int, camera_size: tuple[int, int],
     }
     return {"seed": seed, "success": rec.result.success, "reason": rec.result.reason,
             "params": rec.params, "instruction": env.task.instruction, "arrays": out,
-            "events": task_events(env)}
+            "events": task_events(env), "base_pose": pose_track(rec.base_poses)}
+
+
+POSE_TRACK_HZ = 10
+
+
+def pose_track(poses: np.ndarray) -> list[list[float]]:
+    """The true base pose (x, y, yaw) at 10 Hz, mm / mrad resolution: kept beside a sim
+    recording (never in its features) so a rollout's path can be set against the
+    demonstrations' (`univlat sim drift`)."""
+    step = CONTROL_HZ // POSE_TRACK_HZ
+    return np.round(poses[::step].astype(float), 3).tolist()
 
 
 def task_events(env: G1SkinEnv) -> list[list]:
@@ -88,6 +106,10 @@ def _features(first: dict[str, np.ndarray]) -> dict[str, dict]:
     return feats
 
 
+def _dart(s: RecordSettings) -> tuple[float, float]:
+    return (s.dart_sigma, s.dart_tau)
+
+
 def _worker_init() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # one simulator per core
 
@@ -96,12 +118,12 @@ def _episodes(s: RecordSettings, seeds: list[int]) -> Iterator[dict[str, Any]]:
     """Expert episodes in seed order; in this process for one worker, else a spawn pool."""
     if s.workers <= 1:
         for seed in seeds:
-            yield episode_arrays(s.task, seed, s.camera_size, s.sim)
+            yield episode_arrays(s.task, seed, s.camera_size, s.sim, _dart(s))
         return
     with ProcessPoolExecutor(s.workers, mp_context=get_context("spawn"),
                              initializer=_worker_init) as pool:
         window = 2 * s.workers  # bounded look-ahead: memory stays at a few episodes
-        futures = [pool.submit(episode_arrays, s.task, seed, s.camera_size, s.sim)
+        futures = [pool.submit(episode_arrays, s.task, seed, s.camera_size, s.sim, _dart(s))
                    for seed in seeds[:window]]
         nxt = window
         try:
@@ -109,7 +131,7 @@ def _episodes(s: RecordSettings, seeds: list[int]) -> Iterator[dict[str, Any]]:
                 ep = futures.pop(0).result()
                 if nxt < len(seeds):
                     futures.append(pool.submit(episode_arrays, s.task, seeds[nxt],
-                                               s.camera_size, s.sim))
+                                               s.camera_size, s.sim, _dart(s)))
                     nxt += 1
                 yield ep
         finally:  # the consumer stopped early (enough kept, or an error): drop queued work
@@ -138,7 +160,7 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
                                            codec=s.codec)
                 writer.add_episode(ep["arrays"], ep["instruction"])
                 kept.append({"seed": ep["seed"], "params": ep["params"],
-                             "events": ep["events"]})
+                             "events": ep["events"], "base_pose": ep["base_pose"]})
                 bar.update(1)
                 if len(kept) >= s.episodes:
                     break
@@ -156,13 +178,15 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
     finally:
         bar.close()
     summary = {"task": s.task, "seed": s.seed, "kept": len(kept), "rejected": rejected,
-               "episodes": kept, "layout": jq_garment().name,
+               "dart": {"sigma": s.dart_sigma, "tau": s.dart_tau} if s.dart_sigma else None,
+               "pose_track_hz": POSE_TRACK_HZ, "episodes": kept, "layout": jq_garment().name,
                "episode_events": [k["events"] for k in kept]}  # in dataset episode order
     (out / "meta" / "sim_recording.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
-def check_recording(data: Path, task: str, demos: int, seed: int = 0) -> None:
+def check_recording(data: Path, task: str, demos: int, seed: int = 0,
+                    dart_sigma: float = 0.0) -> None:
     """A dataset left by an earlier run is reused only if it holds what this run asks for."""
     meta = data / "meta" / "sim_recording.json"
     if not meta.exists():
@@ -175,3 +199,7 @@ def check_recording(data: Path, task: str, demos: int, seed: int = 0) -> None:
                          f"{rec.get('task')!r} from recording seed {held}, this run asks for "
                          f"{demos} of {task!r} from seed {seed}; use another --out or the "
                          "same --demos and --record-seed")
+    held_sigma = (rec.get("dart") or {}).get("sigma", 0.0)
+    if held_sigma != dart_sigma:
+        raise ValueError(f"{data}: recorded with DART noise sigma {held_sigma}, this run asks "
+                         f"for {dart_sigma}; use another --out or the same --dart-noise")

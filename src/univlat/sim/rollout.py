@@ -8,7 +8,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from univlat.sim.decoder import TOKEN_DIM, encode_command
+from univlat.sim.decoder import (
+    COMMAND_DIM,
+    TOKEN_DIM,
+    command_to_token,
+    encode_command,
+    token_to_command,
+)
 from univlat.sim.env import G1SkinEnv
 from univlat.sim.tasks.base import TaskResult
 
@@ -45,6 +51,36 @@ class ChunkedExpertController:
         if self.token is None or env.step_index % self.execute == 0:
             self.token = np.asarray(env.task.expert(env), np.float32)
         return self.token
+
+
+class DartExpertController:
+    """The expert with noise injected into what is executed and its clean decision recorded
+    (DART, Laskey et al. 2017): the demonstrations then visit the states just off the
+    expert's path that a trained policy's small errors lead to, each labelled with the
+    expert's correction, so errors are corrected instead of compounding.
+
+    The noise is an Ornstein-Uhlenbeck process in the decoder's 20-dim command space (base
+    velocity, waist, arms; each in [-1, 1]), stationary std `sigma`, correlation time `tau`:
+    slow drifts like a policy's, not white jitter the 40 ms joint filter would average away.
+    Seeded by the episode, so a recording is reproducible. `label` is the token to record."""
+
+    def __init__(self, sigma: float = 0.05, tau: float = 0.5, control_dt: float = 0.02) -> None:
+        if sigma < 0 or tau <= 0:
+            raise ValueError(f"DART noise: sigma >= 0 and tau > 0 expected, got sigma={sigma}, "
+                             f"tau={tau}")
+        self.sigma, self.tau, self.dt = sigma, tau, control_dt
+
+    def reset(self, env: G1SkinEnv, seed: int) -> None:
+        self.rng = np.random.default_rng([seed, 0xDA27])
+        self.noise = self.rng.standard_normal(COMMAND_DIM) * self.sigma
+        self.label: np.ndarray | None = None
+
+    def __call__(self, env: G1SkinEnv, obs: dict[str, Any]) -> np.ndarray:
+        self.label = np.asarray(env.task.expert(env), np.float32)
+        a = np.exp(-self.dt / self.tau)  # exact OU discretisation: the std stays sigma
+        self.noise = a * self.noise + np.sqrt(1 - a * a) * self.sigma * \
+            self.rng.standard_normal(COMMAND_DIM)
+        return command_to_token(token_to_command(self.label) + self.noise)
 
 
 class ConstantController:
@@ -93,6 +129,10 @@ class EpisodeRecord:
     snapshots: list[np.ndarray] = field(default_factory=list)  # third-person images
     # per snapshot: {"t": seconds, "touched": skin devices pressed at that moment}
     snapshot_notes: list[dict[str, Any]] = field(default_factory=list)
+    # per control step: the proprio the policy saw (T, 46) and, for analysis only, the true
+    # base pose (T, 3: x, y, yaw), which no policy observes
+    states: np.ndarray | None = None
+    base_poses: np.ndarray | None = None
 
 
 TOUCH_COUNTS = 20  # a taxel this far above its first reading counts as touched (a strip label)
@@ -114,12 +154,15 @@ def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: 
     """Reset with `seed`, run until the task's timeout or `done`, evaluate."""
     obs = env.reset(seed)
     controller.reset(env, seed)
-    frames, snaps, notes = [], [], []
+    frames, snaps, notes, states, poses = [], [], [], [], []
     snap_steps = round(snapshot_every * 50) if snapshot_every else 0
     for k in range(env.max_steps):
         action = np.asarray(controller(env, obs), np.float32)
-        if keep_frames:
-            frames.append({**obs, "action.motion_token": action})
+        if keep_frames:  # the demonstrated token: a DART expert's clean decision
+            label = getattr(controller, "label", None)
+            frames.append({**obs, "action.motion_token": action if label is None else label})
+        states.append(obs["observation.state"])
+        poses.append(env.base_pose())
         if snap_steps and k % snap_steps == 0:
             snaps.append(env.render_overview())
             notes.append({"t": round(env.time, 2), "touched": touched_devices(env)})
@@ -131,4 +174,5 @@ def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: 
     result = env.task.evaluate(env)
     return EpisodeRecord(seed, env.params, result, env.step_index, frames,
                          np.asarray(env.skin_times) if keep_frames else None,
-                         env.skin_frames if keep_frames else None, snaps, notes)
+                         env.skin_frames if keep_frames else None, snaps, notes,
+                         np.stack(states).astype(np.float32), np.stack(poses).astype(np.float32))

@@ -1,0 +1,139 @@
+"""DART recovery demonstrations and the state-drift analysis (issue 14, step 1)."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from univlat.eval.drift import drift_report, leave_time, nearest_distance
+from univlat.sim.decoder import COMMAND_DIM, encode_command, token_to_command
+from univlat.sim.rollout import DartExpertController
+
+
+def _fake_env(token: np.ndarray) -> SimpleNamespace:
+    return SimpleNamespace(task=SimpleNamespace(expert=lambda env: token))
+
+
+def test_dart_records_the_clean_decision_and_executes_noise_of_the_asked_std():
+    token = encode_command(base_velocity=(0.1, 0.0, 0.0), left_arm=[0.2] * 7)
+    env = _fake_env(token)
+    ctrl = DartExpertController(sigma=0.05, tau=0.5)
+    ctrl.reset(env, seed=3)
+    diffs = []
+    for _ in range(20_000):
+        executed = ctrl(env, {})
+        np.testing.assert_array_equal(ctrl.label, token)  # the label is the expert's own
+        diffs.append(token_to_command(executed) - token_to_command(token))
+    diffs = np.asarray(diffs)
+    assert diffs.shape == (20_000, COMMAND_DIM)
+    # stationary OU: std sigma in every command dim, correlated over ~tau (25 steps)
+    assert np.allclose(diffs.std(0), 0.05, rtol=0.25)
+    lag1 = np.corrcoef(diffs[:-1, 0], diffs[1:, 0])[0, 1]
+    assert lag1 == pytest.approx(np.exp(-0.02 / 0.5), abs=0.02)
+
+
+def test_dart_noise_is_reproducible_per_episode_seed():
+    token = encode_command()
+    env = _fake_env(token)
+
+    def run(seed):
+        c = DartExpertController(sigma=0.1)
+        c.reset(env, seed)
+        return np.stack([c(env, {}) for _ in range(50)])
+
+    np.testing.assert_array_equal(run(1), run(1))
+    assert not np.allclose(run(1), run(2))
+
+
+def test_dart_rejects_bad_settings():
+    with pytest.raises(ValueError, match="sigma"):
+        DartExpertController(sigma=-0.1)
+    with pytest.raises(ValueError, match="tau"):
+        DartExpertController(sigma=0.1, tau=0.0)
+
+
+def test_nearest_distance_matches_brute_force():
+    rng = np.random.default_rng(0)
+    x, bank = rng.standard_normal((700, 5)), rng.standard_normal((300, 5))
+    brute = np.sqrt(((x[:, None, :] - bank[None]) ** 2).sum(-1)).min(1)
+    np.testing.assert_allclose(nearest_distance(x, bank, block=128), brute, rtol=1e-5)
+
+
+def test_leave_time_needs_the_hold_or_the_end():
+    t = np.arange(30) / 10
+    d = np.zeros(30)
+    d[5:8] = 5.0  # 0.3 s above: a blip, not a departure
+    d[12:25] = 5.0  # 1.3 s above: leaves at 1.2 s
+    assert leave_time(t, d, threshold=1.0, hold_s=1.0) == pytest.approx(1.2)
+    d2 = np.zeros(30)
+    d2[27:] = 5.0  # above until the rollout ends (it failed there)
+    assert leave_time(t, d2, threshold=1.0, hold_s=1.0) == pytest.approx(2.7)
+    assert leave_time(t, np.zeros(30), threshold=1.0) is None
+
+
+def test_drift_report_flags_the_rollout_that_leaves():
+    rng = np.random.default_rng(1)
+    demos = [rng.normal(0, 1, (100, 4)).astype(np.float32) for _ in range(4)]
+    stays = rng.normal(0, 1, (500, 4)).astype(np.float32)  # 50 Hz, 10 s
+    drifts = stays.copy()
+    drifts[250:] += 8.0  # off the demonstrations from 5 s on
+    rep = drift_report(demos, [{"seed": 0, "state": stays, "success": True, "reason": ""},
+                               {"seed": 1, "state": drifts, "success": False, "reason": "x"}])
+    assert rep.rollouts[0].leaves_at is None
+    assert rep.rollouts[1].leaves_at == pytest.approx(5.0)
+    assert 0 < rep.threshold < 4
+    with pytest.raises(ValueError, match="at least 2"):
+        drift_report(demos[:1], [])
+
+
+class _CountingEnv:
+    """Just enough of G1SkinEnv for run_episode: five steps, a constant expert."""
+
+    max_steps, params = 5, {}
+
+    def __init__(self, token):
+        self.task = SimpleNamespace(expert=lambda env: token, done=lambda env: False,
+                                    evaluate=lambda env: SimpleNamespace(success=True))
+        self.step_index, self.skin_times, self.skin_frames = 0, [0.0], [{}]
+
+    def _obs(self):
+        return {"observation.state": np.full(46, self.step_index, np.float32)}
+
+    def reset(self, seed):
+        self.step_index = 0
+        return self._obs()
+
+    def step(self, action):
+        self.executed = [*getattr(self, "executed", []), np.asarray(action)]
+        self.step_index += 1
+        return self._obs()
+
+    def base_pose(self):
+        return np.array([0.1 * self.step_index, 0.0, 0.0])
+
+
+def test_run_episode_records_the_dart_label_not_the_executed_token():
+    from univlat.sim.rollout import run_episode
+
+    token = encode_command(base_velocity=(0.2, 0.0, 0.0))
+    env = _CountingEnv(token)
+    rec = run_episode(env, DartExpertController(sigma=0.2), seed=0, keep_frames=True)
+    for frame, executed in zip(rec.frames, env.executed, strict=True):
+        np.testing.assert_array_equal(frame["action.motion_token"], token)
+        assert not np.allclose(executed, token)
+    # the per-step proprio and true base path kept for the drift analysis
+    assert rec.states.shape == (5, 46) and rec.base_poses.shape == (5, 3)
+    np.testing.assert_allclose(rec.base_poses[:, 0], [0.0, 0.1, 0.2, 0.3, 0.4], atol=1e-6)
+
+
+def test_a_recording_is_reused_only_with_the_same_dart_noise(tmp_path):
+    import json
+
+    from univlat.sim.record import check_recording
+
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "sim_recording.json").write_text(json.dumps(
+        {"task": "sweeping", "kept": 12, "seed": 0, "dart": {"sigma": 0.05, "tau": 0.5}}))
+    check_recording(tmp_path, "sweeping", 12, 0, dart_noise=0.05)
+    with pytest.raises(ValueError, match="DART noise sigma 0.05, this run asks for 0.0"):
+        check_recording(tmp_path, "sweeping", 12, 0)
