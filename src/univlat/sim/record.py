@@ -186,7 +186,7 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
 
 
 def check_recording(data: Path, task: str, demos: int, seed: int = 0,
-                    dart_sigma: float = 0.0) -> None:
+                    dart_noise: float = 0.0) -> None:
     """A dataset left by an earlier run is reused only if it holds what this run asks for."""
     meta = data / "meta" / "sim_recording.json"
     if not meta.exists():
@@ -200,6 +200,6 @@ def check_recording(data: Path, task: str, demos: int, seed: int = 0,
                          f"{demos} of {task!r} from seed {seed}; use another --out or the "
                          "same --demos and --record-seed")
     held_sigma = (rec.get("dart") or {}).get("sigma", 0.0)
-    if held_sigma != dart_sigma:
+    if held_sigma != dart_noise:
         raise ValueError(f"{data}: recorded with DART noise sigma {held_sigma}, this run asks "
-                         f"for {dart_sigma}; use another --out or the same --dart-noise")
+                         f"for {dart_noise}; use another --out or the same --dart-noise")
