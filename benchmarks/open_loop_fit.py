@@ -10,6 +10,13 @@ recorded one, so its errors cannot compound. Compared in the decoder's 20-dim co
 - jitter: mean |u[t+1] - u[t]| of the policy's commands against the expert's (a policy whose
   sampled chunks are noisy moves every joint even where the expert holds it still).
 
+And whether the flow-matching head denoises at all: the slope of its velocity along a small
+perturbation of the noisy actions, d<v, dx>/|dx|^2, at flow times t (x_t = (1 - t) noise +
+t action, v -> action - noise). A head that has learnt the flow has slope -1/(1 - t); one that
+has learnt only the conditional mean of the action has slope 0 and keeps all its initial
+noise in every chunk it samples; the spread of 16 chunks sampled for one observation
+(normalised units; 1.0 = the noise kept whole) says the same from the outputs.
+
     python benchmarks/open_loop_fit.py CHECKPOINT DATASET [--episodes 2] [--execute N]
 """
 
@@ -60,6 +67,45 @@ def replay(checkpoint: str, data: str, episode: int, execute: int,
     return np.asarray(policy)[skip:], np.asarray(expert)[skip:]
 
 
+def denoising(checkpoint: str, data: str, frame: int = 300) -> tuple[list, float]:
+    """[(t, slope)] of the head's velocity along a perturbation of x_t, and the spread of 16
+    sampled chunks for one recorded observation."""
+    import torch
+
+    from univlat.data.lerobot import LeRobotDataset
+    from univlat.model.inference import ChunkPredictor
+    from univlat.sim.env import VIEW_NAMES
+
+    ds = LeRobotDataset(data)
+    arrays = ds.load_episode(0)
+    frame = min(frame, len(arrays["observation.state"]) - 1)
+    pred = ChunkPredictor.from_checkpoint(checkpoint)
+    pol = pred.policy
+    obs = {"instruction": ds.episodes[0].tasks[0], "state": arrays["observation.state"][frame],
+           "images": np.stack([arrays[f"observation.images.{v}"][frame] for v in VIEW_NAMES])}
+    if pol.tactile is not None:  # an untouched history: zeros after the deadband
+        obs["tactile"] = np.zeros((pol.cfg.tactile.history, pol.cfg.tactile.feature_dim),
+                                  np.float32)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        pre = pol._prefix(pred.batch_from_observations([obs]), pol.device)
+        shape = (1, pol.cfg.head.action_horizon, pol.cfg.head.max_action_dim)
+        x = torch.randn(shape, generator=gen)
+        dx = 0.1 * torch.randn(shape, generator=gen)
+        slopes = []
+        for t in (0.1, 0.5, 0.9):
+            bucket = pol.action_head.time_bucket(torch.tensor([t]))
+
+            def v(x_, b=bucket):
+                return pol.action_head.run_trunk(x_, b, pre["prefix"], pre["vl"],
+                                                 pre["vlo"].mask, pre["vlo"].image_mask,
+                                                 pre["emb"])[0]
+
+            slopes.append((t, float(((v(x + dx) - v(x)) * dx).sum() / (dx * dx).sum())))
+        chunks = pol.predict_chunk(pred.batch_from_observations([obs] * 16), generator=gen)
+    return slopes, float(chunks.std(0).mean())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("checkpoint")
@@ -84,6 +130,10 @@ def main() -> None:
         jit_p = float(np.abs(np.diff(p[:, sl], axis=0)).mean())
         jit_x = float(np.abs(np.diff(x[:, sl], axis=0)).mean())
         print(f"| {name} | {err:.3f} | {std:.3f} | {jit_p:.4f} | {jit_x:.4f} |")
+    slopes, spread = denoising(args.checkpoint, args.dataset)
+    print("denoising slope d<v,dx>/|dx|^2 (ideal -1/(1-t)): " + ", ".join(
+        f"t={t}: {k:+.2f} (ideal {-1 / (1 - t):+.2f})" for t, k in slopes))
+    print(f"spread of 16 chunks sampled for one observation: {spread:.2f} (1.0: noise kept)")
 
 
 if __name__ == "__main__":

@@ -135,5 +135,5 @@ def test_a_recording_is_reused_only_with_the_same_dart_noise(tmp_path):
     (tmp_path / "meta" / "sim_recording.json").write_text(json.dumps(
         {"task": "sweeping", "kept": 12, "seed": 0, "dart": {"sigma": 0.05, "tau": 0.5}}))
     check_recording(tmp_path, "sweeping", 12, 0, dart_noise=0.05)
-    with pytest.raises(ValueError, match="DART noise sigma 0.05, this run asks for 0.0"):
+    with pytest.raises(ValueError, match=r"DART noise sigma 0\.05, this run asks for 0\.0"):
         check_recording(tmp_path, "sweeping", 12, 0)

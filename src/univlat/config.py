@@ -120,6 +120,9 @@ class ActionHeadConfig:
     add_pos_embed: bool = True  # learned positions on the action tokens
     vl_self_attention_masked: bool = False  # upstream attends over padding too
     strict_action_padding: bool = False  # hide padded action steps from self-attention
+    # initial std of the state/action projectors: "fan_in" (1/sqrt(in), a head trained from
+    # scratch learns to denoise) or "gr00t" (upstream's 0.02); a loaded checkpoint overwrites
+    projector_init: str = "fan_in"
     unet: UnetConfig = field(default_factory=UnetConfig)
 
     @property
@@ -326,6 +329,9 @@ class PolicyConfig:
         if h.state_history_length < 1:
             raise ConfigError(f"head.state_history_length must be >= 1, got "
                               f"{h.state_history_length}")
+        if h.projector_init not in ("fan_in", "gr00t"):
+            raise ConfigError(f"head.projector_init: expected 'fan_in' or 'gr00t', got "
+                              f"{h.projector_init!r}")
         if not 0 <= h.embodiment_id < h.num_embodiments:
             raise ConfigError(
                 f"head.embodiment_id={h.embodiment_id} must be in [0, {h.num_embodiments})"

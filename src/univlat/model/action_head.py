@@ -25,11 +25,12 @@ class FlowMatchingActionHead(nn.Module):
             raise ValueError(f"head.num_heads x head.head_dim = {W} must equal "
                              f"head.input_embedding_dim = {cfg.input_embedding_dim}")
         E = cfg.num_embodiments
+        init = cfg.projector_init
         self.state_encoder = CategorySpecificMLP(E, cfg.max_state_dim * cfg.state_history_length,
-                                                 cfg.hidden_size, W)
-        self.action_encoder = MultiEmbodimentActionEncoder(cfg.max_action_dim, W, E)
+                                                 cfg.hidden_size, W, init)
+        self.action_encoder = MultiEmbodimentActionEncoder(cfg.max_action_dim, W, E, init)
         self.action_decoder = CategorySpecificMLP(E, cfg.output_dim, cfg.hidden_size,
-                                                  cfg.max_action_dim)
+                                                  cfg.max_action_dim, init)
         if cfg.add_pos_embed:  # (initialised N(0, 1); a released checkpoint overwrites it)
             self.position_embedding = nn.Embedding(cfg.max_seq_len, W)
         self.vlln = nn.LayerNorm(cfg.backbone_embedding_dim) if cfg.use_vlln else nn.Identity()

@@ -143,12 +143,33 @@ class TimestepEncoder(nn.Module):
         return e.linear_2(F.silu(e.linear_1(h)))
 
 
+PROJECTOR_INITS = ("fan_in", "gr00t")
+
+
+def projector_std(init: str, in_dim: int) -> float:
+    """Initial weight std of a category-specific projector.
+
+    "gr00t": N(0, 0.02), upstream's, for a head it then pretrains at scale. "fan_in":
+    N(0, 1 / in_dim), for a head trained from scratch on a benchmark's few demonstrations:
+    with 0.02 in every layer of the action encoder and decoder the noisy-action path is so
+    weak that thousands of steps learn only the conditional mean of the action and each
+    sampled chunk keeps most of its initial noise (BENCHMARKS.md, "the action head never
+    learnt to denoise"). A released checkpoint overwrites either."""
+    if init == "gr00t":
+        return 0.02
+    if init == "fan_in":
+        return in_dim ** -0.5
+    raise ValueError(f"head.projector_init: expected one of {PROJECTOR_INITS}, got {init!r}")
+
+
 class CategorySpecificLinear(nn.Module):
     """One weight matrix per embodiment, stored as W[E, in, out] and b[E, out] (GR00T layout)."""
 
-    def __init__(self, num_categories: int, in_dim: int, out_dim: int) -> None:
+    def __init__(self, num_categories: int, in_dim: int, out_dim: int,
+                 init: str = "gr00t") -> None:
         super().__init__()
-        self.W = nn.Parameter(0.02 * torch.randn(num_categories, in_dim, out_dim))
+        self.W = nn.Parameter(projector_std(init, in_dim)
+                              * torch.randn(num_categories, in_dim, out_dim))
         self.b = nn.Parameter(torch.zeros(num_categories, out_dim))
 
     def forward(self, x: torch.Tensor, cat_ids: torch.Tensor) -> torch.Tensor:
@@ -160,10 +181,11 @@ class CategorySpecificLinear(nn.Module):
 
 
 class CategorySpecificMLP(nn.Module):
-    def __init__(self, num_categories: int, in_dim: int, hidden_dim: int, out_dim: int) -> None:
+    def __init__(self, num_categories: int, in_dim: int, hidden_dim: int, out_dim: int,
+                 init: str = "gr00t") -> None:
         super().__init__()
-        self.layer1 = CategorySpecificLinear(num_categories, in_dim, hidden_dim)
-        self.layer2 = CategorySpecificLinear(num_categories, hidden_dim, out_dim)
+        self.layer1 = CategorySpecificLinear(num_categories, in_dim, hidden_dim, init)
+        self.layer2 = CategorySpecificLinear(num_categories, hidden_dim, out_dim, init)
 
     def forward(self, x: torch.Tensor, cat_ids: torch.Tensor) -> torch.Tensor:
         return self.layer2(F.relu(self.layer1(x, cat_ids)), cat_ids)
@@ -172,12 +194,13 @@ class CategorySpecificMLP(nn.Module):
 class MultiEmbodimentActionEncoder(nn.Module):
     """Noisy actions + sinusoidal timestep -> action tokens: W1, concat with tau, W2, swish, W3."""
 
-    def __init__(self, action_dim: int, width: int, num_embodiments: int) -> None:
+    def __init__(self, action_dim: int, width: int, num_embodiments: int,
+                 init: str = "gr00t") -> None:
         super().__init__()
         self.width = width
-        self.W1 = CategorySpecificLinear(num_embodiments, action_dim, width)
-        self.W2 = CategorySpecificLinear(num_embodiments, 2 * width, width)
-        self.W3 = CategorySpecificLinear(num_embodiments, width, width)
+        self.W1 = CategorySpecificLinear(num_embodiments, action_dim, width, init)
+        self.W2 = CategorySpecificLinear(num_embodiments, 2 * width, width, init)
+        self.W3 = CategorySpecificLinear(num_embodiments, width, width, init)
 
     def forward(self, actions: torch.Tensor, t_bucket: torch.Tensor,
                 cat_ids: torch.Tensor) -> torch.Tensor:
