@@ -6,7 +6,9 @@ trained checkpoint is reused, and only rollouts missing from the results file ar
 interrupted experiment picks up where it stopped without repeating a finished rollout.
 
 Profiles: `quick` (CPU, about 16 minutes: Back-Tap, three main variants, one seed, 10
-rollouts) and `full` (the paper's protocol: five tasks x the four main variants at 20 rollouts,
+rollouts), `medium` (all five tasks x the four main variants, a second training seed on
+Back-Tap and Sweeping, the ablations on both; a few hours on 2 CPU cores) and `full` (the
+paper's protocol: five tasks x the four main variants at 20 rollouts,
 the three ablations on Table Sweeping and Back-Tap at 10, and the from-scratch Diffusion Policy
 baseline, whose chunks the validity check screens as on the robot).
 """
