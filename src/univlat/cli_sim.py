@@ -15,7 +15,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     summary = record_dataset(args.out, RecordSettings(
         task=args.task, episodes=args.episodes, seed=args.seed, workers=args.workers,
         camera_size=args.camera_size, codec=args.codec, progress=not args.quiet,
-        dart_sigma=args.dart_noise, dart_tau=args.dart_tau))
+        dart_noise=args.dart_noise, dart_tau=args.dart_tau))
     print(f"{args.out}: {summary['kept']} demonstrations of {args.task} "
           f"({len(summary['rejected'])} expert failures skipped)")
     return 0

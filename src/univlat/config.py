@@ -82,6 +82,9 @@ class UnetConfig:
     tactile_cond_dim: int = 128  # flattened-tactile-history MLP output in the conditioning
 
 
+PROJECTOR_INITS = ("fan_in", "gr00t")  # see model.layers.projector_std
+
+
 @dataclass
 class ActionHeadConfig:
     """Flow-matching DiT head in the structure (and key names) of Isaac-GR00T's, or (`kind`)
@@ -329,8 +332,8 @@ class PolicyConfig:
         if h.state_history_length < 1:
             raise ConfigError(f"head.state_history_length must be >= 1, got "
                               f"{h.state_history_length}")
-        if h.projector_init not in ("fan_in", "gr00t"):
-            raise ConfigError(f"head.projector_init: expected 'fan_in' or 'gr00t', got "
+        if h.projector_init not in PROJECTOR_INITS:
+            raise ConfigError(f"head.projector_init: expected one of {PROJECTOR_INITS}, got "
                               f"{h.projector_init!r}")
         if not 0 <= h.embodiment_id < h.num_embodiments:
             raise ConfigError(

@@ -23,6 +23,10 @@ import numpy as np
 
 STATE_KEY = "observation.state"
 SAMPLE_HZ = 10  # frames compared per second (50 Hz data subsampled)
+TRACE_HZ = 50  # rollout traces hold one state per control step
+STD_FLOOR = 0.05  # rad for joints (gravity is unitless), about 3 deg: a dim the
+# demonstrations barely move (a servoed pelvis's gravity, a joint held still) would otherwise
+# make a 0.01 rad deviation look like a thousand standard deviations
 
 
 @dataclass
@@ -64,11 +68,6 @@ def nearest(x: np.ndarray, bank: np.ndarray, block: int = 512
 
 def nearest_distance(x: np.ndarray, bank: np.ndarray, block: int = 512) -> np.ndarray:
     return nearest(x, bank, block)[0]
-
-
-STD_FLOOR = 0.05  # rad for joints (gravity is unitless), about 3 deg: a dim the
-# demonstrations barely move (a servoed pelvis's gravity, a joint held still) would otherwise
-# make a 0.01 rad deviation look like a thousand standard deviations
 
 
 def _scaler(demos: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -146,7 +145,7 @@ def drift_report(demos: list[np.ndarray], rollouts: list[dict], demo_poses=(),
         loo.append(nearest_distance(zi, bank))
     threshold = float(np.quantile(np.concatenate(loo), quantile))
     bank = np.concatenate(z)
-    step = 50 // SAMPLE_HZ
+    step = TRACE_HZ // SAMPLE_HZ
     out = []
     for r in rollouts:
         zs = (r["state"][::step] - mean) / std
@@ -214,10 +213,9 @@ def plot_drift(rep: DriftReport, path: str | Path, title: str = "") -> Path:
         top.plot(p[:, 1], p[:, 0], color="0.7", lw=0.8)
     for r in rep.rollouts:
         if r.base_pose is not None:
-            top.plot(r.base_pose[:, 1], r.base_pose[:, 0],
-                     color="tab:green" if r.success else "tab:red", lw=1.2)
-            top.plot(r.base_pose[-1, 1], r.base_pose[-1, 0], "x",
-                     color="tab:green" if r.success else "tab:red")
+            color = "tab:green" if r.success else "tab:red"
+            top.plot(r.base_pose[:, 1], r.base_pose[:, 0], color=color, lw=1.2)
+            top.plot(r.base_pose[-1, 1], r.base_pose[-1, 0], "x", color=color)
     top.invert_xaxis()  # +y (the robot's left) drawn on the left
     top.set_xlabel("y (m)")
     top.set_ylabel("x (m, forward)")

@@ -110,7 +110,7 @@ def record_or_reuse(data: Path, task: str, demos: int, workers: int, progress: b
     else:
         record_dataset(data, RecordSettings(task=task, episodes=demos, seed=seed,
                                             workers=workers, progress=progress,
-                                            dart_sigma=dart_noise))
+                                            dart_noise=dart_noise))
     return data
 
 

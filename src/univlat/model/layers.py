@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from univlat.config import PROJECTOR_INITS
+
 
 class Attention(nn.Module):
     """Multi-head attention; cross-attention when `kv_dim` differs or context is passed.
@@ -141,9 +143,6 @@ class TimestepEncoder(nn.Module):
         e = self.timestep_embedder
         h = diffusion_timestep_features(t_bucket, self.freq_dim).to(e.linear_1.weight.dtype)
         return e.linear_2(F.silu(e.linear_1(h)))
-
-
-PROJECTOR_INITS = ("fan_in", "gr00t")
 
 
 def projector_std(init: str, in_dim: int) -> float:

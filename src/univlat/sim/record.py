@@ -46,7 +46,7 @@ class RecordSettings:
     sim: dict[str, Any] = field(default_factory=dict)  # extra SimSettings fields
     # DART: OU noise (std, in command units) added to what the expert executes while its clean
     # decision is recorded; 0 records the expert as it is
-    dart_sigma: float = 0.0
+    dart_noise: float = 0.0
     dart_tau: float = 0.5
 
 
@@ -107,7 +107,7 @@ def _features(first: dict[str, np.ndarray]) -> dict[str, dict]:
 
 
 def _dart(s: RecordSettings) -> tuple[float, float]:
-    return (s.dart_sigma, s.dart_tau)
+    return (s.dart_noise, s.dart_tau)
 
 
 def _worker_init() -> None:
@@ -178,7 +178,7 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
     finally:
         bar.close()
     summary = {"task": s.task, "seed": s.seed, "kept": len(kept), "rejected": rejected,
-               "dart": {"sigma": s.dart_sigma, "tau": s.dart_tau} if s.dart_sigma else None,
+               "dart": {"sigma": s.dart_noise, "tau": s.dart_tau} if s.dart_noise else None,
                "pose_track_hz": POSE_TRACK_HZ, "episodes": kept, "layout": jq_garment().name,
                "episode_events": [k["events"] for k in kept]}  # in dataset episode order
     (out / "meta" / "sim_recording.json").write_text(json.dumps(summary, indent=2))
