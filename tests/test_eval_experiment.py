@@ -154,7 +154,49 @@ def test_medium_profile_is_all_tasks_with_a_spread_and_the_ablations():
     assert {c.task for c in spread} == {"backtap", "sweeping"} and len(spread) == 2 * 4
     assert {c.task for c in abl} == {"sweeping", "backtap"} and len(abl) == 2 * 3
     assert len(s.cells) == 34 and all(c.episodes == 10 for c in s.cells)
-    assert (s.demos, s.steps, s.batch_size) == (20, 3600, 16)
+    assert (s.demos, s.batch_size) == (20, 16)
+    assert s.steps_for("backtap") == 3600 and s.steps_for("basket") == 7200
+    # an interrupted run has the whole main table before any spread or ablation cell
+    assert s.cells[:20] == tuple(main)
+
+
+def test_cells_run_in_their_order_and_each_task_trains_its_own_length(fake_pipeline, tmp_path,
+                                                                      monkeypatch):
+    steps = []
+    train = E.train_or_reuse
+    monkeypatch.setattr(E, "train_or_reuse", lambda cfg, *a: steps.append(
+        (cfg.variant, cfg.optim.steps)) or train(cfg, *a))
+    s = E.ExperimentSettings.medium(tasks=("backtap", "basket"), episodes=1, out_dir=tmp_path,
+                                    progress=False, traces=False)
+    E.run_experiment(s)
+    trained = [run.split(str(tmp_path))[1] for run in fake_pipeline["train"]]
+    # the main cells of both tasks come first, then the spread, then the ablations
+    assert [r.split("/")[2] for r in trained[:8]] == ["backtap"] * 4 + ["basket"] * 4
+    assert all(r.endswith("seed43") for r in trained[8:12])
+    assert [n for v, n in steps if v == "univlat"] == [3600, 7200, 3600]
+
+
+def test_stage_timings_survive_a_resume(fake_pipeline, tmp_path):
+    import json
+
+    s = E.ExperimentSettings.quick(variants=("no_tactile", "univlat"), episodes=3,
+                                   out_dir=tmp_path, progress=False)
+    fake_pipeline["stop_after"] = 4  # no_tactile done, univlat interrupted in its rollouts
+    with pytest.raises(InterruptedRunError):
+        E.run_experiment(s)
+    first = json.loads((tmp_path / "timings.json").read_text())
+    assert "backtap/embedded/no_tactile/seed42/eval" in first
+    assert "backtap/embedded/univlat/seed42/train" in first and "total" not in first
+    fake_pipeline["stop_after"] = None
+    s2 = E.ExperimentSettings.quick(variants=("no_tactile", "univlat"), episodes=3,
+                                    out_dir=tmp_path, progress=False)
+    E.run_experiment(s2)
+    second = json.loads((tmp_path / "timings.json").read_text())
+    assert second["backtap/embedded/no_tactile/seed42/eval"] == \
+        first["backtap/embedded/no_tactile/seed42/eval"]  # not rerun: kept, not lost
+    assert "backtap/embedded/univlat/seed42/eval" in second and "total" in second
+    assert second["backtap/embedded/univlat/seed42/train"] >= \
+        first["backtap/embedded/univlat/seed42/train"]  # the resumed part adds to the first
 
 
 def test_an_interrupted_training_run_resumes_from_its_last_checkpoint(monkeypatch, tmp_path):

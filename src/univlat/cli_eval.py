@@ -16,6 +16,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     for key in ("demos", "steps", "batch_size", "lr", "record_seed", "dart_noise"):
         if getattr(args, key) is not None:
             kw[key] = getattr(args, key)
+    if args.steps is not None:
+        kw["task_steps"] = {}  # --steps is every task's length
     if args.base:
         kw["bases"] = tuple(Path(p) for p in args.base)
         kw["embodiment"] = args.embodiment
@@ -98,7 +100,8 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     e.add_argument("--profile", default="quick", choices=["quick", "medium", "full"],
                    help="quick: Back-Tap, 3 variants, 10 rollouts (CPU, ~16 min); medium: 5 "
                    "tasks x 4 variants x 10, a second seed on Back-Tap and Sweeping, the "
-                   "ablations on both (a few hours on 2 CPU cores; not yet run end to end); "
+                   "ablations on both; Back-Tap 3600 steps, the others 7200 (about 6 h on 2 "
+                   "CPU cores, resumable); "
                    "full: the paper's matrix (5 tasks x 4 variants x 20, ablations x 10, DP "
                    "baseline; for a GPU box)")
     e.add_argument("--out", default="runs/experiment", help="output directory (resumes)")

@@ -16,6 +16,8 @@ baseline, whose chunks the validity check screens as on the robot).
 from __future__ import annotations
 
 import functools
+import itertools
+import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -51,6 +53,9 @@ class ExperimentSettings:
     cells: tuple[Cell, ...] = ()
     demos: int = 12
     steps: int = 3600
+    # per-task training length where it differs from `steps` (the medium profile's contact
+    # tasks need twice Back-Tap's: BENCHMARKS.md, "Basket at 7200 steps")
+    task_steps: dict[str, int] = field(default_factory=dict)
     batch_size: int = 16
     lr: float | None = None  # None: 3e-4 on the stand-in, a base's own recipe on a base
     preset: str = "tiny"
@@ -67,6 +72,9 @@ class ExperimentSettings:
     progress: bool = True
     timings: dict[str, float] = field(default_factory=dict)
 
+    def steps_for(self, task: str) -> int:
+        return self.task_steps.get(task, self.steps)
+
     @classmethod
     def quick(cls, tasks=("backtap",), variants=("no_tactile", "tactile_no_pred", "univlat"),
               seeds=(42,), episodes: int = 10, **kw: Any) -> ExperimentSettings:
@@ -79,13 +87,15 @@ class ExperimentSettings:
                **kw: Any) -> ExperimentSettings:
         """All five tasks x the four main variants at 10 rollouts, a second training seed on
         Back-Tap and Sweeping (the spread), and the three ablations on Sweeping and Back-Tap:
-        a few hours on 2 CPU cores, resumable at every stage."""
+        about six hours on 2 CPU cores, resumable at every stage. Ordered so that an
+        interrupted run has the main table first: main cells, then the spread, then the
+        ablations. Back-Tap trains 3600 steps, the contact tasks 7200."""
         cells = [Cell(t, v, s, episodes) for t in tasks for v in MAIN_VARIANTS for s in seeds]
         cells += [Cell(t, v, spread_seed, episodes) for t in spread_tasks if t in tasks
                   for v in MAIN_VARIANTS if spread_seed not in seeds]
         cells += [Cell(t, v, s, episodes) for t in ("sweeping", "backtap") if t in tasks
                   for v in ABLATION_VARIANTS if v not in MAIN_VARIANTS for s in seeds]
-        base = {"demos": 20, "steps": 3600, "batch_size": 16}
+        base = {"demos": 20, "steps": 7200, "task_steps": {"backtap": 3600}, "batch_size": 16}
         return cls(cells=tuple(cells), **{**base, **kw})
 
     @classmethod
@@ -166,16 +176,18 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
                if any(_key(c, b, e) not in done for e in _episode_seeds(c))])
     log.info("experiment: %d of %d cells to run (the rest are in %s)", eta.total,
              sum(len(_runs_of(c, s)) for c in s.cells), results.path)
-    for task in dict.fromkeys(c.task for c in s.cells):
-        cells = [c for c in s.cells if c.task == task]
-        todo = [c for c in cells if _missing(c, s, done)]
+    timings = StageTimings(s.out_dir / "timings.json", s.timings)
+    for task, group in itertools.groupby(s.cells, key=lambda c: c.task):  # in the cells' order
+        todo = [c for c in group if _missing(c, s, done)]
         if not todo:
             log.info("%s: every rollout already in %s", task, results.path)
             continue
         t0 = time.time()
+        recorded = (s.out_dir / "data" / task / "meta" / "info.json").exists()
         data = record_or_reuse(s.out_dir / "data" / task, task, s.demos, s.workers, s.progress,
                                s.record_seed, s.dart_noise)
-        s.timings[f"{task}/record"] = round(time.time() - t0, 1)
+        if not recorded:
+            timings.add(f"{task}/record", time.time() - t0)
         inputs: dict[str, tuple] = {}  # per backbone kind: episodes + normaliser
         for cell in todo:
             for backbone, base in _runs_of(cell, s):
@@ -191,7 +203,7 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
                 else:
                     ckpt = _train_on_base(cell, base, s, data, layout, run_dir)
                 label = f"{task}/{backbone}/{cell.variant}/seed{cell.seed}"
-                s.timings[f"{label}/train"] = round(time.time() - t0, 1)
+                timings.add(f"{label}/train", time.time() - t0)
                 eta.start(label)
                 seeds = [e for e in _episode_seeds(cell) if _key(cell, backbone, e) not in done]
                 t0 = time.time()
@@ -201,10 +213,28 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
                                       trace_first=s.trace_episodes),
                          on_episode=lambda row, c=cell, k=backbone, p=ckpt: results.append(
                              rollout_record(c, k, p, row)))
-                s.timings[f"{label}/eval"] = round(time.time() - t0, 1)
+                timings.add(f"{label}/eval", time.time() - t0)
                 eta.finish(label)
-    s.timings["total"] = round(time.time() - start, 1)
+    timings.add("total", time.time() - start)
     return results
+
+
+class StageTimings:
+    """Wall seconds of each stage, kept in `timings.json` beside the results so that a run
+    resumed over several sessions still reports every stage's time; a resumed stage adds
+    its seconds to the interrupted part's."""
+
+    def __init__(self, path: Path, live: dict[str, float]) -> None:
+        self.path, self.live = path, live
+        if path.exists():
+            live.update(json.loads(path.read_text()))
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.live[stage] = round(self.live.get(stage, 0.0) + seconds, 1)
+        tmp = self.path.with_suffix(".tmp")
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(self.live, indent=1, sort_keys=True))
+        tmp.replace(self.path)
 
 
 class Eta:
@@ -256,8 +286,9 @@ BASE_LABELS = {"gr00t": "gr00t_n17", "pi05": "pi05"}
 def _train_standin(cell: Cell, kind: str, s: ExperimentSettings, data: Path,
                    inputs: dict[str, tuple], layout, run_dir: Path) -> Path:
     cfg = make_config(s.preset, cell.variant, **{
-        "backbone.kind": kind, "optim.steps": s.steps, "optim.batch_size": s.batch_size,
-        "optim.lr": 3e-4 if s.lr is None else s.lr, "optim.seed": cell.seed},
+        "backbone.kind": kind, "optim.steps": s.steps_for(cell.task),
+        "optim.batch_size": s.batch_size, "optim.lr": 3e-4 if s.lr is None else s.lr,
+        "optim.seed": cell.seed},
         **layout_overrides(layout))
 
     def load() -> tuple:  # one encoding of the task's data per backbone kind
@@ -278,10 +309,11 @@ def _train_on_base(cell: Cell, base: Path, s: ExperimentSettings, data: Path, la
     """Fine-tune `cell.variant` on `base` (the checkpoint's recipe, the experiment's scale)."""
     from univlat.train.base import prepare_base_run
 
-    ckpt = run_dir / f"checkpoint-{s.steps:07d}"
+    steps = s.steps_for(cell.task)
+    ckpt = run_dir / f"checkpoint-{steps:07d}"
     if ckpt.exists():
         return ckpt
-    overrides: dict[str, Any] = {"optim.steps": s.steps, "optim.batch_size": s.batch_size,
+    overrides: dict[str, Any] = {"optim.steps": steps, "optim.batch_size": s.batch_size,
                                  "optim.seed": cell.seed}
     if s.lr is not None:
         overrides["optim.lr"] = s.lr
@@ -289,7 +321,7 @@ def _train_on_base(cell: Cell, base: Path, s: ExperimentSettings, data: Path, la
                            embodiment=s.embodiment, cache_dir=s.out_dir / "cache",
                            progress=s.progress)
     train_policy(run.model.cfg, run.dataset, run.normalizer,
-                 run_settings(run_dir, s.steps, s.progress), model=run.model)
+                 run_settings(run_dir, steps, s.progress), model=run.model)
     return ckpt
 
 
