@@ -49,7 +49,7 @@ def replay(checkpoint: str, data: str, episode: int, execute: int,
 
     torch.set_num_threads(2)
     ds = LeRobotDataset(data)
-    arrays = ds.load_episode(episode)
+    arrays = ds.load_episode(episode, [*ds.features, "action.motion_token"])  # either schema
     instruction = ds.episodes[episode].tasks[0]
     predictor = ChunkPredictor.from_checkpoint(checkpoint)
     if inference_steps:  # a diagnosis knob: is the error the sampler's resolution?

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from univlat.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter, convert_to_v3
+from univlat.data.convert import convert_dataset
+from univlat.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
 from univlat.data.synthetic import BackTapTask, make_backtap_episode
 
 pa = pytest.importorskip("pyarrow")
@@ -103,12 +104,15 @@ def test_v21_read_and_convert_to_v3(tmp_path):
     assert old.version == "v2.1"
     np.testing.assert_array_equal(old.load_episode(1)["observation.tactile.torso"],
                                   episodes[1]["observation.tactile.torso"])
-    convert_to_v3(tmp_path / "old", tmp_path / "new", codec="libx264")
+    convert_dataset(tmp_path / "old", tmp_path / "new", codec="libx264")
     new = LeRobotDataset(tmp_path / "new")
     assert new.version == "v3.0" and [e.length for e in new.episodes] == [25, 25]
     for i in range(2):
-        np.testing.assert_array_equal(new.load_episode(i)["observation.state"],
-                                      episodes[i]["observation.state"])
+        got = new.load_episode(i, ["observation.state", "action", "action.motion_token"])
+        np.testing.assert_array_equal(got["observation.state"], episodes[i]["observation.state"])
+        # the old column is the new `action`, and still readable under its old name
+        np.testing.assert_array_equal(got["action"], episodes[i]["action.motion_token"])
+        np.testing.assert_array_equal(got["action.motion_token"], got["action"])
 
 
 def test_damaged_datasets_give_clear_errors(tmp_path):

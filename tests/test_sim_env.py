@@ -163,8 +163,13 @@ def test_record_writes_a_valid_dataset_and_nothing_on_failure(tmp_path, monkeypa
     assert summary["kept"] == 2
     assert validate_dataset(out, jq_garment()) == []
     ds = LeRobotDataset(out)
-    arrays = ds.load_episode(0)
+    arrays = ds.load_episode(0, [*ds.features, "action.motion_token", "state.left_arm"])
     assert arrays["observation.tactile.torso"].dtype == np.uint8
+    # GR00T's schema: one `action` column (LeRobot's), the token its named slice
+    assert ds.features["action"]["shape"] == [64] and "action.motion_token" not in ds.features
+    np.testing.assert_array_equal(arrays["action.motion_token"], arrays["action"])
+    np.testing.assert_array_equal(arrays["state.left_arm"], arrays["observation.state"][:, 15:22])
+    assert ds.modality["tactile"]["torso"] == {"original_key": "observation.tactile.torso"}
     assert arrays["action.motion_token"].shape == (1500, 64)
     assert arrays["observation.images.ego_view_left"].shape == (1500, 32, 32, 3)
     # the skin stream was resampled onto the 50 Hz grid: the back lights during contact

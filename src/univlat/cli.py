@@ -163,10 +163,10 @@ def cmd_data(args: argparse.Namespace) -> int:
               "dataset(s)")
         return 1 if problems else 0
     if args.data_command == "convert":
-        from univlat.data.lerobot import convert_to_v3
+        from univlat.data.convert import convert_dataset
 
-        out = convert_to_v3(args.src, args.dst, codec=args.codec)
-        print(f"wrote LeRobot v3.0 dataset {out}")
+        out = convert_dataset(args.src, args.dst, codec=args.codec)
+        print(f"wrote LeRobot v3.0 dataset {out} (one `action` column, meta/modality.json)")
         return 0
     if args.data_command == "synthetic":
         from univlat.data.synthetic import make_backtap_episodes
@@ -297,7 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
     dv.add_argument("--layout", default=None, help="skin layout file (default: the JQ garment)")
     dv.add_argument("--deadband", type=finite_float(0.0), default=2.0,
                     help="counts above the baseline that count as touch (as in train)")
-    dc = dsub.add_parser("convert", help="write a v3.0 copy of a v2.1 (or v3.0) dataset")
+    dc = dsub.add_parser("convert", help="write a v3.0 copy of a v2.1 or v3.0 dataset in "
+                         "GR00T's schema: one `action` column (what LeRobot's policies read), "
+                         "its parts named in meta/modality.json")
     dc.add_argument("src", help="dataset to read (v2.1 or v3.0)")
     dc.add_argument("dst", help="v3.0 dataset to write (must not exist)")
     dc.add_argument("--codec", default="libsvtav1", help="video codec (libsvtav1, libx264)")

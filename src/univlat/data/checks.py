@@ -46,7 +46,7 @@ def episode_problems(ds: LeRobotDataset, ep: EpisodeInfo, arrays: dict[str, np.n
     where = f"{ds.root}: episode {ep.index}"
     problems = []
     for key, values in arrays.items():
-        feature = ds.features.get(key, {})
+        feature = ds.feature(key) or {}
         if feature.get("dtype") in IMAGE_DTYPES:
             declared = declared_image_shape(feature)
             got = tuple(values.shape[1:])

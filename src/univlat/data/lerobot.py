@@ -5,6 +5,7 @@ v3.0 layout written here (one data file and one video file per key, chunk 000):
     meta/stats.json           min/max/mean/std/count and q01/q10/q50/q90/q99 per feature
     meta/tasks.parquet        task (index) -> task_index
     meta/episodes/chunk-000/file-000.parquet   length, tasks, index ranges, video timestamps
+    meta/modality.json        GR00T's slices of `action` / `observation.state` (when given)
     data/chunk-000/file-000.parquet            one row per frame
     videos/<key>/chunk-000/file-000.mp4        episodes back to back
 A dataset is written under a temporary directory and renamed into place by `finalize()`, so an
@@ -21,6 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
+from univlat.data.modality import (
+    MODALITY_FILE,
+    ModalityError,
+    Slice,
+    check_modality,
+    modality_slice,
+    read_modality,
+)
 from univlat.data.normalize import compute_stats
 from univlat.data.video import DEFAULT_CODEC, VideoError, decode_video, encode_video
 
@@ -147,10 +156,12 @@ class LeRobotWriter:
 
     `features` follows LeRobot: {key: {"dtype": "float32"|"uint8"|"int64"|"bool"|"video",
     "shape": [...], "names": ...}}; video frames are passed as (T, H, W, 3) uint8.
+    `modality` (GR00T's meta/modality.json) is checked against the features and written.
     """
 
     def __init__(self, root: str | Path, fps: int, features: dict[str, dict],
-                 robot_type: str = "unitree_g1", codec: str = DEFAULT_CODEC) -> None:
+                 robot_type: str = "unitree_g1", codec: str = DEFAULT_CODEC,
+                 modality: dict | None = None) -> None:
         self.root, self.fps, self.robot_type, self.codec = Path(root), fps, robot_type, codec
         if self.root.exists():
             raise FileExistsError(f"{self.root}: already exists; refusing to overwrite a dataset")
@@ -158,6 +169,12 @@ class LeRobotWriter:
         for key in self.features:
             if key in AUTO_KEYS:
                 raise DatasetError(f"feature {key!r} is added automatically; do not declare it")
+        if modality is not None:
+            try:
+                check_modality(modality, self.features, "modality")
+            except ModalityError as err:
+                raise DatasetError(str(err)) from err
+        self.modality = modality
         self.tmp = self.root.parent / f".tmp-{self.root.name}-{os.getpid()}"
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
@@ -252,6 +269,8 @@ class LeRobotWriter:
                 "splits": {"train": f"0:{len(self._episodes)}"}, "data_path": V3_DATA,
                 "video_path": V3_VIDEO if self._videos else None, "features": features}
         (self.tmp / "meta/info.json").write_text(json.dumps(info, indent=2))
+        if self.modality is not None:
+            (self.tmp / MODALITY_FILE).write_text(json.dumps(self.modality, indent=2))
         os.replace(self.tmp, self.root)
         return self.root
 
@@ -288,8 +307,26 @@ class LeRobotDataset:
                 raise DatasetError(f"{info_path}: missing key {key!r}")
         self.fps = int(self.info["fps"])
         self.features: dict[str, dict] = self.info["features"]
+        try:
+            self.modality = read_modality(self.root, self.features)
+        except ModalityError as err:
+            raise DatasetError(str(err)) from err
         self.episodes = self._v3_episodes() if self.version == "v3.0" else self._v21_episodes()
         self._data_cache: dict[Path, dict[str, np.ndarray]] = {}
+
+    def feature(self, key: str) -> dict | None:
+        """A column's feature, or for a modality key (`action.motion_token`) the feature of
+        the slice it names; None if the dataset has neither."""
+        if key in self.features:
+            return self.features[key]
+        part = self._slice(key)
+        if part is None:
+            return None
+        return {**self.features[part.column], "shape": [part.width], "names": None,
+                "slice_of": part.column}
+
+    def _slice(self, key: str) -> Slice | None:
+        return None if key in self.features else modality_slice(self.modality, key)
 
     @property
     def video_keys(self) -> list[str]:
@@ -372,13 +409,18 @@ class LeRobotDataset:
         return self._data_cache[path]
 
     def load_episode(self, i: int, keys: list[str] | None = None) -> dict[str, np.ndarray]:
-        """Arrays (T, ...) of one episode; video keys decoded to (T, H, W, 3) uint8."""
+        """Arrays (T, ...) of one episode; video keys decoded to (T, H, W, 3) uint8. Keys are
+        columns, or modality keys (`action.motion_token`) read as their slice of a column.
+        None: every column."""
         ep = self.episodes[i]
         keys = keys or list(self.features)
-        unknown = sorted(set(keys) - set(self.features))
+        unknown = sorted(k for k in keys if self.feature(k) is None)
         if unknown:
+            sliced = [f"{kind}.{name}" for kind in ("state", "action")
+                      for name in self.modality.get(kind, {})]
             raise DatasetError(f"{self.root}: episode {ep.index}: unknown keys {unknown}; "
-                               f"features are {sorted(self.features)}")
+                               f"features are {sorted(self.features)}"
+                               + (f", modality keys {sliced}" if sliced else ""))
         path = self.data_file(ep)
         cols = self._columns(path)
         if self.version == "v3.0":
@@ -391,10 +433,14 @@ class LeRobotDataset:
             if key in self.video_keys:
                 out[key] = self._video(ep, key)
                 continue
-            if key not in cols:
-                raise DatasetError(f"{path}: episode {ep.index}: column {key!r} missing")
-            arr = cols[key][sel]
-            shape = list(self.features[key].get("shape", []))
+            part = self._slice(key)
+            column = key if part is None else part.column
+            if column not in cols:
+                raise DatasetError(f"{path}: episode {ep.index}: column {column!r} missing")
+            arr = cols[column][sel]
+            if part is not None:
+                arr = arr.reshape(len(arr), -1)[:, part.start:part.end]
+            shape = list(self.feature(key).get("shape", []))
             want = (ep.length,) if shape in ([], [1]) else (ep.length, *shape)  # scalars: (T,)
             if arr.shape != want and arr.size == int(np.prod(want)) and len(arr) == want[0]:
                 arr = arr.reshape(want)  # multi-dimensional features stored flat
@@ -424,18 +470,3 @@ class LeRobotDataset:
     def stats(self) -> dict:
         path = self.root / "meta/stats.json"
         return json.loads(path.read_text()) if path.is_file() else {}
-
-
-def convert_to_v3(src: str | Path, dst: str | Path, codec: str = DEFAULT_CODEC) -> Path:
-    """Rewrite any readable dataset (v2.1 or v3.0) as v3.0."""
-    ds = LeRobotDataset(src)
-    features = {k: {kk: vv for kk, vv in f.items() if kk != "info"}
-                for k, f in ds.features.items() if k not in AUTO_KEYS}
-    writer = LeRobotWriter(dst, ds.fps, features, ds.info.get("robot_type") or "unknown", codec)
-    try:
-        for i, ep in enumerate(ds.episodes):
-            writer.add_episode(ds.load_episode(i, list(features)), ep.tasks[0] if ep.tasks else "")
-        return writer.finalize()
-    except BaseException:
-        writer.abort()
-        raise

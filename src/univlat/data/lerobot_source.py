@@ -1,10 +1,11 @@
 """LeRobot datasets -> training episodes, through the one tactile preprocessing path.
 
 Keys (the G1 recording convention): proprio `observation.state` (46), action
-`action.motion_token` (64), raw skin `observation.tactile.<device>` (uint8 per device of the
-layout), camera views = every video/image key (stereo = two keys, sorted by name), or, when the
-policy names its views (a GR00T checkpoint's modality config), the keys ending in those names, in
-that order.
+`action.motion_token` (64: GR00T's modality key, a slice of the `action` column named in
+meta/modality.json, or in older datasets its own column), raw skin
+`observation.tactile.<device>` (uint8 per device of the layout), camera views = every
+video/image key (stereo = two keys, sorted by name), or, when the policy names its views (a
+GR00T checkpoint's modality config), the keys ending in those names, in that order.
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ def check_dataset(ds: LeRobotDataset, layout: SkinLayout, keys: DatasetKeys,
     expect = {keys.state: [state_dim], keys.action: [action_dim],
               **{keys.tactile(d.name): [d.channels] for d in layout.devices}}
     for key, shape in expect.items():
-        feat = ds.features.get(key)
+        feat = ds.feature(key)
         if feat is None:
             problems.append(f"{ds.root}: feature {key!r} missing (expected shape {shape})")
         elif list(feat.get("shape", [])) != shape:

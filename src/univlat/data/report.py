@@ -13,6 +13,7 @@ from univlat.data.checks import UnwiredTally, episode_problems, numeric_keys
 from univlat.data.episodes import Episode
 from univlat.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
 from univlat.data.lerobot_source import DatasetKeys, check_dataset, image_keys
+from univlat.data.modality import SONIC_STATE_GROUPS, g1_modality, slices
 from univlat.data.synthetic import raw_skin_frames
 from univlat.tactile.layout import SkinLayout
 
@@ -91,6 +92,8 @@ def validate_dataset(root: str | Path, layout: SkinLayout, keys: DatasetKeys | N
     except DatasetError as err:
         return [str(err)]
     want = [*numeric_keys(ds), *image_keys(ds)]
+    if keys.action not in want:  # a modality slice: read too, for the token bound
+        want.append(keys.action)
     unwired = UnwiredTally(layout, deadband, keys.baseline_frames)
     for i, ep in enumerate(ds.episodes):
         try:
@@ -120,19 +123,23 @@ def episodes_to_lerobot(episodes: Sequence[Episode], out: str | Path, layout: Sk
     features = {
         "observation.state": {"dtype": "float32", "shape": [first.state.shape[1]],
                               "names": None},
-        "action.motion_token": {"dtype": "float32", "shape": [first.action.shape[1]],
-                                "names": None},
+        "action": {"dtype": "float32", "shape": [first.action.shape[1]], "names": None},
         **{f"observation.tactile.{d.name}": {"dtype": "uint8", "shape": [d.channels],
                                              "names": None} for d in layout.devices},
         **{f"observation.images.ego_view_{side}": {"dtype": "video", "shape": [H, W, 3],
                                                    "names": ["height", "width", "channel"]}
            for side in ("left", "right")[:V]},
     }
-    writer = LeRobotWriter(out, fps, features, codec=codec)
+    views = [f"ego_view_{side}" for side in ("left", "right")[:V]]
+    modality = g1_modality(views, layout.device_names,
+                           action_groups=(("motion_token", first.action.shape[1]),))
+    if first.state.shape[1] != sum(w for _, w in SONIC_STATE_GROUPS):
+        modality["state"] = slices([("state", first.state.shape[1])])
+    writer = LeRobotWriter(out, fps, features, codec=codec, modality=modality)
     try:
         for ep in episodes:
             raw = raw_skin_frames(ep.tactile, layout, rng=rng)
-            frames = {"observation.state": ep.state, "action.motion_token": ep.action,
+            frames = {"observation.state": ep.state, "action": ep.action,
                       **{f"observation.tactile.{k}": v for k, v in raw.items()},
                       **{f"observation.images.ego_view_{side}": ep.images[:, v]
                          for v, side in enumerate(("left", "right")[:V])}}

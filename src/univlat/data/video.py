@@ -6,6 +6,7 @@ timestamps fall in [from_timestamp, to_timestamp).
 
 from __future__ import annotations
 
+import contextlib
 import os
 from fractions import Fraction
 from pathlib import Path
@@ -31,31 +32,74 @@ class VideoError(RuntimeError):
 os.environ.setdefault("SVT_LOG", "1")  # errors only
 
 
+class VideoStreamWriter:
+    """One video file written episode after episode: frames are encoded as they come, so a
+    writer holds one episode, never the file. Frame k gets timestamp k / fps."""
+
+    def __init__(self, path: str | Path, fps: int, codec: str = DEFAULT_CODEC,
+                 crf: int = 30) -> None:
+        self.path, self.fps, self.codec, self.crf = Path(path), fps, codec, crf
+        self.frames = 0
+        self._container = self._stream = None
+        self._size: tuple[int, int] | None = None
+
+    def _open(self, H: int, W: int) -> None:
+        av = _av()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        options = {"crf": str(self.crf), "g": "2"} if self.codec == "libsvtav1" \
+            else {"crf": str(self.crf)}
+        self._container = av.open(str(self.path), "w")
+        self._stream = self._container.add_stream(self.codec, rate=self.fps, options=options)
+        self._stream.width, self._stream.height, self._stream.pix_fmt = W, H, "yuv420p"
+        self._stream.time_base = Fraction(1, self.fps)
+        self._size = (H, W)
+
+    def write(self, frames: np.ndarray) -> None:
+        av = _av()
+        frames = np.asarray(frames)
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+            raise ValueError(f"video frames: expected uint8 (T, H, W, 3), got {frames.dtype} "
+                             f"{frames.shape}")
+        if self._container is None:
+            self._open(*frames.shape[1:3])
+        elif frames.shape[1:3] != self._size:
+            raise ValueError(f"{self.path}: frames are {frames.shape[1]}x{frames.shape[2]}, the "
+                             f"file's earlier frames {self._size[0]}x{self._size[1]}")
+        for frame_rgb in frames:
+            frame = av.VideoFrame.from_ndarray(frame_rgb, format="rgb24")
+            frame.pts = self.frames
+            self.frames += 1
+            for packet in self._stream.encode(frame):
+                self._container.mux(packet)
+
+    def close(self) -> dict:
+        """Flush the encoder; LeRobot's `info` block for the feature."""
+        if self._container is None:
+            raise ValueError(f"{self.path}: no frames written")
+        for packet in self._stream.encode():
+            self._container.mux(packet)
+        self._container.close()
+        self._container = None
+        H, W = self._size
+        return {"video.height": H, "video.width": W,
+                "video.codec": self.codec.removeprefix("lib"), "video.pix_fmt": "yuv420p",
+                "video.is_depth_map": False, "video.fps": self.fps, "video.channels": 3,
+                "has_audio": False}
+
+    def abort(self) -> None:
+        if self._container is not None:
+            # a failed encoder may refuse to close; the file is dropped anyway
+            with contextlib.suppress(Exception):
+                self._container.close()
+            self._container = None
+
+
 def encode_video(path: str | Path, frames: np.ndarray, fps: int, codec: str = DEFAULT_CODEC,
                  crf: int = 30) -> dict:
     """Write (T, H, W, 3) uint8 frames; returns LeRobot's `info` block for the feature."""
-    av = _av()
-    frames = np.asarray(frames)
-    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-        raise ValueError(f"video frames: expected uint8 (T, H, W, 3), got {frames.dtype} "
-                         f"{frames.shape}")
-    T, H, W, _ = frames.shape
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    options = {"crf": str(crf), "g": "2"} if codec == "libsvtav1" else {"crf": str(crf)}
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream(codec, rate=fps, options=options)
-        stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
-        stream.time_base = Fraction(1, fps)
-        for t in range(T):
-            frame = av.VideoFrame.from_ndarray(frames[t], format="rgb24")
-            frame.pts = t
-            for packet in stream.encode(frame):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    return {"video.height": H, "video.width": W, "video.codec": codec.removeprefix("lib"),
-            "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps,
-            "video.channels": 3, "has_audio": False}
+    writer = VideoStreamWriter(path, fps, codec, crf)
+    writer.write(frames)
+    return writer.close()
 
 
 def decode_video(path: str | Path, start: float = 0.0, end: float | None = None,

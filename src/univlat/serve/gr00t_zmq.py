@@ -36,14 +36,12 @@ import msgpack
 import numpy as np
 import zmq
 
+from univlat.data.modality import LANGUAGE_KEY, SONIC_STATE_GROUPS
 from univlat.serve import schema as S
 from univlat.serve.service import PolicyService, UnsafeOutputError, internal_error_message
 
 log = logging.getLogger(__name__)
 DEFAULT_PORT = 5550  # where SONIC's VLA client looks for the GR00T server
-STATE_GROUPS = (("left_leg", 6), ("right_leg", 6), ("waist", 3), ("left_arm", 7),
-                ("right_arm", 7), ("left_hand", 7), ("right_hand", 7), ("projected_gravity", 3))
-LANGUAGE_KEY = "annotation.human.task_description"
 MAX_REQUEST_BYTES = 8 * 2**20  # as the websocket server: real observations are ~2 MB
 
 
@@ -94,10 +92,10 @@ def flatten_observation(obs: Any) -> dict[str, Any]:
         return obs
     flat: dict[str, Any] = {}
     parts = []
-    for group, dim in STATE_GROUPS:
+    for group, dim in SONIC_STATE_GROUPS:
         if group not in obs["state"]:
             raise S.SchemaError(f"state.{group}: missing; expected groups "
-                                f"{[g for g, _ in STATE_GROUPS]}")
+                                f"{[g for g, _ in SONIC_STATE_GROUPS]}")
         x = _first(obs["state"][group], f"state.{group}")[-1]
         if x.shape != (dim,):
             raise S.SchemaError(f"state.{group}: expected {dim} values, got {x.shape}")
@@ -170,7 +168,7 @@ class Gr00tZmqServer:
             return {k: {"__ModalityConfig_class__": True, "as_json": json.dumps(v)}
                     for k, v in cfg.items()}
         cfg = {"video": {"delta_indices": [0], "modality_keys": list(spec.views)},
-               "state": {"delta_indices": [0], "modality_keys": [g for g, _ in STATE_GROUPS]},
+               "state": {"delta_indices": [0], "modality_keys": [g for g, _ in SONIC_STATE_GROUPS]},
                "action": {"delta_indices": list(range(self.service.horizon)),
                           "modality_keys": ["motion_token"]},
                "language": {"delta_indices": [0], "modality_keys": [LANGUAGE_KEY]}}

@@ -23,6 +23,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from univlat.data.lerobot import DatasetError, LeRobotWriter
+from univlat.data.modality import g1_modality
 from univlat.sim.env import CONTROL_HZ, VIEW_NAMES, G1SkinEnv, SimSettings
 from univlat.sim.rollout import DartExpertController, ExpertController, run_episode
 from univlat.sim.tasks import make_task
@@ -30,7 +31,8 @@ from univlat.tactile.layout import jq_garment
 from univlat.tactile.preprocess import latest_sample_index
 
 log = logging.getLogger(__name__)
-STATE_KEY, ACTION_KEY = "observation.state", "action.motion_token"
+STATE_KEY, ACTION_KEY = "observation.state", "action"
+TOKEN_KEY = "action.motion_token"  # the rollout frames' key; the `action` column's one slice
 
 
 @dataclass
@@ -67,7 +69,7 @@ def episode_arrays(task: str, seed: int, camera_size: tuple[int, int],
     idx, _ = latest_sample_index(rec.skin_times, grid)
     out: dict[str, Any] = {
         STATE_KEY: np.stack([f[STATE_KEY] for f in frames]).astype(np.float32),
-        ACTION_KEY: np.stack([f[ACTION_KEY] for f in frames]).astype(np.float32),
+        ACTION_KEY: np.stack([f[TOKEN_KEY] for f in frames]).astype(np.float32),
         **{f"observation.tactile.{d}": np.stack([rec.skin_frames[i][d] for i in idx])
            for d in rec.skin_frames[0]},
         **{f"observation.images.{v}": np.stack([f[f"observation.images.{v}"] for f in frames])
@@ -104,6 +106,12 @@ def _features(first: dict[str, np.ndarray]) -> dict[str, dict]:
         else:
             feats[key] = {"dtype": str(arr.dtype), "shape": list(arr.shape[1:]), "names": None}
     return feats
+
+
+def _modality(first: dict[str, np.ndarray]) -> dict:
+    prefix = "observation.tactile."
+    return g1_modality(VIEW_NAMES, [k.removeprefix(prefix) for k in first
+                                    if k.startswith(prefix)])
 
 
 def _dart(s: RecordSettings) -> tuple[float, float]:
@@ -157,7 +165,7 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
                     continue
                 if writer is None:
                     writer = LeRobotWriter(out, CONTROL_HZ, _features(ep["arrays"]),
-                                           codec=s.codec)
+                                           codec=s.codec, modality=_modality(ep["arrays"]))
                 writer.add_episode(ep["arrays"], ep["instruction"])
                 kept.append({"seed": ep["seed"], "params": ep["params"],
                              "events": ep["events"], "base_pose": ep["base_pose"]})

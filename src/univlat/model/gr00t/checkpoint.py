@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from univlat.config import PolicyConfig
+from univlat.data.modality import SONIC_ACTION_GROUPS, SONIC_STATE_GROUPS
 from univlat.data.normalize import Normalizer
 from univlat.model import release_io
 from univlat.model.action_head import FlowMatchingActionHead
@@ -37,8 +38,6 @@ from univlat.model.gr00t.processor import (
     BUILTIN_EMBODIMENT_IDS,
     EMBODIMENT_IDS,
     PROCESSOR_CONFIG,
-    SONIC_ACTION_GROUPS,
-    SONIC_STATE_GROUPS,
     STATISTICS,
     Gr00tProcessor,
     resolve_model_dir,

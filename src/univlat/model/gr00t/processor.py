@@ -44,12 +44,6 @@ BUILTIN_EMBODIMENT_IDS = {
     "unitree_g1_full_body_with_waist_height_nav_cmd": 25,
     "real_r1_pro_sharpa_relative_eef": 26, "xdof_relative_eef_relative_joint": 27,
 }
-#: the paper's G1 under SONIC: the 46-dim proprio in these groups, the 64-dim motion token
-SONIC_STATE_GROUPS = (("left_leg", 6), ("right_leg", 6), ("waist", 3), ("left_arm", 7),
-                      ("right_arm", 7), ("left_hand", 7), ("right_hand", 7),
-                      ("projected_gravity", 3))
-SONIC_ACTION_GROUPS = (("motion_token", 64),)
-LANGUAGE_KEY = "annotation.human.task_description"
 
 
 def formalize_language(text: str) -> str:

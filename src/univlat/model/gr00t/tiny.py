@@ -28,14 +28,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from univlat.data.modality import LANGUAGE_KEY, SONIC_ACTION_GROUPS, SONIC_STATE_GROUPS
 from univlat.model.gr00t.images import ImageSettings, PatchSpec
 from univlat.model.gr00t.processor import (
     BUILTIN_EMBODIMENT_IDS,
     EMBODIMENT_IDS,
-    LANGUAGE_KEY,
     PROCESSOR_CONFIG,
-    SONIC_ACTION_GROUPS,
-    SONIC_STATE_GROUPS,
     STATISTICS,
 )
 from univlat.model.gr00t.release import DEFAULT_TAG, RELEASED_CONFIG
