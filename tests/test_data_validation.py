@@ -11,8 +11,9 @@ import shutil
 import numpy as np
 import pytest
 
-from univlat.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
+from univlat.data.lerobot import DatasetError, LeRobotDataset
 from univlat.data.lerobot_source import load_episodes
+from univlat.data.lerobot_writer import LeRobotWriter
 from univlat.data.report import validate_dataset
 from univlat.tactile.layout import jq_garment
 from univlat.tactile.preprocess import TactilePreprocessor

@@ -123,7 +123,7 @@ def test_from_rollout_and_dataset(tmp_path):
     assert out["png"].stat().st_size > 10_000 and "mp4" not in out
 
     pytest.importorskip("pyarrow")
-    from univlat.data.lerobot import LeRobotWriter
+    from univlat.data.lerobot_writer import LeRobotWriter
 
     feats = {f"observation.tactile.{d.name}": {"dtype": "uint8", "shape": [d.channels],
                                                "names": None} for d in LAYOUT.devices}

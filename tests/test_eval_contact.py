@@ -89,7 +89,7 @@ def test_rollout_npz_round_trip(tmp_path):
 
 
 def _write_dataset(root, episodes: list[np.ndarray], fps: int = 50):
-    from univlat.data.lerobot import LeRobotWriter
+    from univlat.data.lerobot_writer import LeRobotWriter
 
     feats = {"observation.state": {"dtype": "float32", "shape": [4], "names": None},
              "observation.tactile.right_arm": {"dtype": "uint8", "shape": [256], "names": None}}
@@ -167,7 +167,7 @@ def test_contact_command_names_the_task_and_writes_into_a_directory(tmp_path, mo
     pytest.importorskip("pyarrow")
     import univlat.eval.contact as C
     from univlat.cli import main
-    from univlat.data.lerobot import LeRobotWriter
+    from univlat.data.lerobot_writer import LeRobotWriter
 
     seen = {}
     real = C.plot_contact_dynamics

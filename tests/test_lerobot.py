@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from univlat.data.convert import convert_dataset
-from univlat.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
+from univlat.data.lerobot import DatasetError, LeRobotDataset
+from univlat.data.lerobot_writer import LeRobotWriter
 from univlat.data.synthetic import BackTapTask, make_backtap_episode
 
 pa = pytest.importorskip("pyarrow")

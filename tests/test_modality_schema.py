@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from univlat.data.convert import convert_dataset
-from univlat.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
+from univlat.data.lerobot import DatasetError, LeRobotDataset
 from univlat.data.lerobot_source import load_episodes
+from univlat.data.lerobot_writer import LeRobotWriter
 from univlat.data.report import episodes_to_lerobot
 from univlat.data.synthetic import make_backtap_episodes
 from univlat.tactile.layout import jq_garment

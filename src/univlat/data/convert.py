@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from univlat.data.lerobot import AUTO_KEYS, LeRobotDataset, LeRobotWriter
+from univlat.data.lerobot import AUTO_KEYS, LeRobotDataset
+from univlat.data.lerobot_writer import LeRobotWriter
 from univlat.data.modality import LANGUAGE_KEY, SONIC_STATE_GROUPS, slices
 from univlat.data.video import DEFAULT_CODEC
 

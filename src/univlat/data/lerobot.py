@@ -1,37 +1,32 @@
-"""LeRobot datasets on disk: read v2.1 and v3.0, write v3.0 (pyarrow + PyAV, no lerobot needed).
+"""LeRobot datasets on disk: read v2.1 and v3.0 (pyarrow + PyAV, no lerobot needed).
 
-v3.0 layout written here (one data file and one video file per key, chunk 000):
-    meta/info.json            codebase_version "v3.0", fps, features, totals, path templates
+v3.0 layout (`lerobot_writer` writes it):
+    meta/info.json            codebase_version "v3.0", fps, features, totals, path templates,
+                              chunks_size and the file size thresholds
     meta/stats.json           min/max/mean/std/count and q01/q10/q50/q90/q99 per feature
     meta/tasks.parquet        task (index) -> task_index
-    meta/episodes/chunk-000/file-000.parquet   length, tasks, index ranges, video timestamps
+    meta/episodes/chunk-NNN/file-NNN.parquet   length, tasks, index ranges, file indices,
+                                               video timestamps, per-episode stats
     meta/modality.json        GR00T's slices of `action` / `observation.state` (when given)
-    data/chunk-000/file-000.parquet            one row per frame
-    videos/<key>/chunk-000/file-000.mp4        episodes back to back
-A dataset is written under a temporary directory and renamed into place by `finalize()`, so an
-interrupted write never leaves a dataset that looks complete.
+    data/chunk-NNN/file-NNN.parquet            one row per frame, many episodes per file
+    videos/<key>/chunk-NNN/file-NNN.mp4        episodes back to back
 """
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from univlat.data.modality import (
-    MODALITY_FILE,
     ModalityError,
     Slice,
-    check_modality,
     modality_slice,
     read_modality,
 )
-from univlat.data.normalize import compute_stats
-from univlat.data.video import DEFAULT_CODEC, VideoError, decode_video, encode_video
+from univlat.data.video import VideoError, decode_video
 
 AUTO_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 V3_DATA = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -63,25 +58,6 @@ def _read_table(path: Path):
         raise DatasetError(f"{path}: cannot read parquet ({err})") from err
 
 
-def _tasks_table(tasks: list[str]):
-    """LeRobot reads tasks.parquet as a pandas frame indexed by the task text, with a
-    `task_index` column; the pandas schema metadata says which column is the index."""
-    pa, _ = _pa()
-    pandas_meta = {
-        "index_columns": ["task"],
-        "column_indexes": [],
-        "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-             "numpy_type": "int64", "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode",
-             "numpy_type": "object", "metadata": None},
-        ],
-    }
-    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
-                      "task": pa.array(tasks, pa.string())})
-    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
-
-
 def _decode_images(col, path: Path, key: str) -> np.ndarray:
     """LeRobot image features: a struct {bytes, path} per row holding an encoded PNG/JPEG."""
     import io
@@ -99,183 +75,6 @@ def _decode_images(col, path: Path, key: str) -> np.ndarray:
             raise DatasetError(f"{path}: row {n}, key {key!r}: cannot decode image "
                                f"({err})") from err
     return np.stack(out)
-
-
-def _stats(values: np.ndarray) -> dict[str, list]:
-    s = compute_stats(values.reshape(len(values), -1))
-    flat = values.reshape(len(values), -1).astype(np.float64)
-    for q in (0.10, 0.50, 0.90):
-        s[f"q{int(q * 100):02d}"] = np.quantile(flat, q, axis=0).tolist()
-    return s
-
-
-def _sampled_frames(frames: np.ndarray) -> np.ndarray:
-    """The frames LeRobot's statistics look at: ~100 spread over the episode (all of a
-    shorter one), sides above 300 px subsampled towards 150 px."""
-    T = len(frames)
-    count = max(min(100, T), min(int(T ** 0.75), 10_000))
-    picked = frames[np.round(np.linspace(0, T - 1, count)).astype(int)]
-    H, W = picked.shape[1:3]
-    if max(H, W) >= 300:
-        step = int(max(H, W) / 150)
-        picked = picked[:, ::step, ::step]
-    return picked
-
-
-def image_stats(frames: np.ndarray) -> dict[str, list]:
-    """Per-channel statistics of (T, H, W, 3) uint8 frames, as LeRobot writes them: values in
-    [0, 1], each statistic shaped (3, 1, 1), `count` the number of frames sampled."""
-    picked = _sampled_frames(np.asarray(frames))
-    pixels = picked.reshape(-1, picked.shape[-1]).astype(np.float64) / 255.0  # (N*H*W, 3)
-    s = _stats(pixels)
-    out = {k: np.asarray(v).reshape(-1, 1, 1).tolist() for k, v in s.items() if k != "count"}
-    out["count"] = [len(picked)]
-    return out
-
-
-def aggregate_image_stats(parts: list[dict[str, list]]) -> dict[str, list]:
-    """Dataset statistics from per-episode ones: count-weighted mean, pooled variance, min and
-    max; quantiles as the count-weighted mean of the episodes' (an approximation, as LeRobot's
-    aggregation makes)."""
-    w = np.array([p["count"][0] for p in parts], np.float64)
-    arr = {k: np.stack([np.asarray(p[k], np.float64) for p in parts])
-           for k in parts[0] if k != "count"}
-    weights = (w / w.sum())[:, None, None, None]
-    mean = (weights * arr["mean"]).sum(0)
-    var = (weights * (arr["std"] ** 2 + (arr["mean"] - mean) ** 2)).sum(0)
-    out = {"min": arr["min"].min(0), "max": arr["max"].max(0), "mean": mean,
-           "std": np.sqrt(var)}
-    out.update({k: (weights * v).sum(0) for k, v in arr.items() if k.startswith("q")})
-    result = {k: v.tolist() for k, v in out.items()}
-    result["count"] = [int(w.sum())]
-    return result
-
-
-class LeRobotWriter:
-    """Write a LeRobot v3.0 dataset episode by episode.
-
-    `features` follows LeRobot: {key: {"dtype": "float32"|"uint8"|"int64"|"bool"|"video",
-    "shape": [...], "names": ...}}; video frames are passed as (T, H, W, 3) uint8.
-    `modality` (GR00T's meta/modality.json) is checked against the features and written.
-    """
-
-    def __init__(self, root: str | Path, fps: int, features: dict[str, dict],
-                 robot_type: str = "unitree_g1", codec: str = DEFAULT_CODEC,
-                 modality: dict | None = None) -> None:
-        self.root, self.fps, self.robot_type, self.codec = Path(root), fps, robot_type, codec
-        if self.root.exists():
-            raise FileExistsError(f"{self.root}: already exists; refusing to overwrite a dataset")
-        self.features = {k: dict(v) for k, v in features.items()}
-        for key in self.features:
-            if key in AUTO_KEYS:
-                raise DatasetError(f"feature {key!r} is added automatically; do not declare it")
-        if modality is not None:
-            try:
-                check_modality(modality, self.features, "modality")
-            except ModalityError as err:
-                raise DatasetError(str(err)) from err
-        self.modality = modality
-        self.tmp = self.root.parent / f".tmp-{self.root.name}-{os.getpid()}"
-        if self.tmp.exists():
-            shutil.rmtree(self.tmp)
-        self.tmp.mkdir(parents=True)
-        self._columns: dict[str, list[np.ndarray]] = {k: [] for k in (*self.features, *AUTO_KEYS)}
-        self._videos: dict[str, list[np.ndarray]] = {k: [] for k, f in self.features.items()
-                                                     if f["dtype"] == "video"}
-        self._episodes: list[dict] = []
-        self._tasks: dict[str, int] = {}
-        self._frames = 0
-
-    def add_episode(self, frames: dict[str, np.ndarray], task: str) -> None:
-        missing = sorted(set(self.features) - set(frames))
-        if missing:
-            raise DatasetError(f"episode {len(self._episodes)}: missing keys {missing}")
-        T = len(next(iter(frames.values())))
-        for key, feat in self.features.items():
-            arr = np.asarray(frames[key])
-            want = (T, *feat["shape"]) if feat["dtype"] != "video" else None
-            if len(arr) != T or (want is not None and arr.shape != want):
-                raise DatasetError(f"episode {len(self._episodes)}, key {key!r}: expected shape "
-                                   f"{want or (T, 'H', 'W', 3)}, got {arr.shape}")
-        ep = len(self._episodes)
-        task_index = self._tasks.setdefault(task, len(self._tasks))
-        record = {"episode_index": ep, "tasks": [task], "length": T,
-                  "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
-                  "data/chunk_index": 0, "data/file_index": 0,
-                  "dataset_from_index": self._frames, "dataset_to_index": self._frames + T}
-        for key in self._videos:
-            start = sum(len(v) for v in self._videos[key]) / self.fps
-            self._videos[key].append(np.asarray(frames[key], dtype=np.uint8))
-            record.update({f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": 0,
-                           f"videos/{key}/from_timestamp": start,
-                           f"videos/{key}/to_timestamp": start + T / self.fps})
-        for key in self.features:
-            if key not in self._videos:
-                self._columns[key].append(np.asarray(frames[key]))
-        self._columns["timestamp"].append(np.arange(T, dtype=np.float32) / self.fps)
-        self._columns["frame_index"].append(np.arange(T, dtype=np.int64))
-        self._columns["episode_index"].append(np.full(T, ep, np.int64))
-        self._columns["index"].append(np.arange(self._frames, self._frames + T, dtype=np.int64))
-        self._columns["task_index"].append(np.full(T, task_index, np.int64))
-        for key in self.features:
-            stats = (image_stats(frames[key]) if key in self._videos
-                     else _stats(np.asarray(frames[key], dtype=np.float64)))
-            for stat, v in stats.items():
-                record[f"stats/{key}/{stat}"] = v
-        self._episodes.append(record)
-        self._frames += T
-
-    def finalize(self) -> Path:
-        pa, pq = _pa()
-        if not self._episodes:
-            raise DatasetError(f"{self.root}: no episodes were added")
-        data = {}
-        for key, parts in self._columns.items():
-            if key in self._videos:
-                continue
-            arr = np.concatenate(parts)
-            if arr.ndim > 1:  # one fixed-size list per row, as LeRobot's vector features
-                arr = arr.reshape(len(arr), -1)
-                data[key] = pa.FixedSizeListArray.from_arrays(pa.array(arr.ravel()), arr.shape[1])
-            else:
-                data[key] = pa.array(arr)
-        (self.tmp / "data/chunk-000").mkdir(parents=True)
-        pq.write_table(pa.table(data), self.tmp / "data/chunk-000/file-000.parquet")
-        stats = {key: _stats(np.concatenate(self._columns[key]).astype(np.float64))
-                 for key in self.features if key not in self._videos}
-        for key, parts in self._videos.items():
-            frames = np.concatenate(parts)
-            info = encode_video(self.tmp / V3_VIDEO.format(video_key=key, chunk_index=0,
-                                                           file_index=0), frames, self.fps,
-                                self.codec)
-            self.features[key]["info"] = info
-            stats[key] = aggregate_image_stats([
-                {k.split("/")[-1]: v for k, v in e.items() if k.startswith(f"stats/{key}/")}
-                for e in self._episodes])
-        (self.tmp / "meta/episodes/chunk-000").mkdir(parents=True)
-        episodes = {k: [e[k] for e in self._episodes] for k in self._episodes[0]}
-        pq.write_table(pa.table(episodes), self.tmp / "meta/episodes/chunk-000/file-000.parquet")
-        tasks = sorted(self._tasks, key=self._tasks.get)
-        pq.write_table(_tasks_table(tasks), self.tmp / "meta/tasks.parquet")
-        (self.tmp / "meta/stats.json").write_text(json.dumps(stats))
-        features = dict(self.features)
-        features.update({"timestamp": {"dtype": "float32", "shape": [1], "names": None},
-                         **{k: {"dtype": "int64", "shape": [1], "names": None}
-                            for k in AUTO_KEYS[1:]}})
-        info = {"codebase_version": "v3.0", "robot_type": self.robot_type,
-                "total_episodes": len(self._episodes), "total_frames": self._frames,
-                "total_tasks": len(tasks), "chunks_size": 1000, "data_files_size_in_mb": 100,
-                "video_files_size_in_mb": 200, "fps": self.fps,
-                "splits": {"train": f"0:{len(self._episodes)}"}, "data_path": V3_DATA,
-                "video_path": V3_VIDEO if self._videos else None, "features": features}
-        (self.tmp / "meta/info.json").write_text(json.dumps(info, indent=2))
-        if self.modality is not None:
-            (self.tmp / MODALITY_FILE).write_text(json.dumps(self.modality, indent=2))
-        os.replace(self.tmp, self.root)
-        return self.root
-
-    def abort(self) -> None:
-        shutil.rmtree(self.tmp, ignore_errors=True)
 
 
 @dataclass

@@ -11,8 +11,9 @@ import numpy as np
 
 from univlat.data.checks import UnwiredTally, episode_problems, numeric_keys
 from univlat.data.episodes import Episode
-from univlat.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
+from univlat.data.lerobot import DatasetError, LeRobotDataset
 from univlat.data.lerobot_source import DatasetKeys, check_dataset, image_keys
+from univlat.data.lerobot_writer import LeRobotWriter
 from univlat.data.modality import SONIC_STATE_GROUPS, g1_modality, slices
 from univlat.data.synthetic import raw_skin_frames
 from univlat.tactile.layout import SkinLayout

@@ -40,6 +40,8 @@ class VideoStreamWriter:
                  crf: int = 30) -> None:
         self.path, self.fps, self.codec, self.crf = Path(path), fps, codec, crf
         self.frames = 0
+        self.bytes = 0  # encoded bytes muxed so far
+        self.encoded = 0  # frames muxed so far: the encoder holds some of `frames` back
         self._container = self._stream = None
         self._size: tuple[int, int] | None = None
 
@@ -54,7 +56,9 @@ class VideoStreamWriter:
         self._stream.time_base = Fraction(1, self.fps)
         self._size = (H, W)
 
-    def write(self, frames: np.ndarray) -> None:
+    def write(self, frames: np.ndarray, keyframe_first: bool = False) -> None:
+        """Encode frames; `keyframe_first` makes the first one a keyframe, so that a reader
+        seeking to it decodes nothing before it."""
         av = _av()
         frames = np.asarray(frames)
         if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
@@ -65,19 +69,25 @@ class VideoStreamWriter:
         elif frames.shape[1:3] != self._size:
             raise ValueError(f"{self.path}: frames are {frames.shape[1]}x{frames.shape[2]}, the "
                              f"file's earlier frames {self._size[0]}x{self._size[1]}")
-        for frame_rgb in frames:
+        for n, frame_rgb in enumerate(frames):
             frame = av.VideoFrame.from_ndarray(frame_rgb, format="rgb24")
             frame.pts = self.frames
+            if keyframe_first and n == 0:
+                frame.pict_type = av.video.frame.PictureType.I
             self.frames += 1
-            for packet in self._stream.encode(frame):
-                self._container.mux(packet)
+            self._mux(self._stream.encode(frame))
+
+    def _mux(self, packets) -> None:
+        for packet in packets:
+            self.bytes += packet.size
+            self.encoded += 1
+            self._container.mux(packet)
 
     def close(self) -> dict:
         """Flush the encoder; LeRobot's `info` block for the feature."""
         if self._container is None:
             raise ValueError(f"{self.path}: no frames written")
-        for packet in self._stream.encode():
-            self._container.mux(packet)
+        self._mux(self._stream.encode())
         self._container.close()
         self._container = None
         H, W = self._size

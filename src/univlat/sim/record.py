@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from univlat.data.lerobot import DatasetError, LeRobotWriter
+from univlat.data.lerobot import DatasetError
+from univlat.data.lerobot_writer import LeRobotWriter
 from univlat.data.modality import g1_modality
 from univlat.sim.env import CONTROL_HZ, VIEW_NAMES, G1SkinEnv, SimSettings
 from univlat.sim.rollout import DartExpertController, ExpertController, run_episode
