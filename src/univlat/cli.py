@@ -34,6 +34,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     from univlat.model.backbone import build_backbone
     from univlat.model.visual_cache import cache_visual_features
 
+    if args.data != ["synthetic"]:
+        from univlat.data.hub import resolve_dataset
+
+        args.data = [resolve_dataset(d) for d in args.data]  # hub repo ids -> cached snapshots
     overrides = {"backbone.kind": backbone_kind_for(args.variant, args.backbone),
                  **_parse_overrides(args.set)}
     for key, value in (("optim.steps", args.steps), ("optim.batch_size", args.batch_size),
@@ -128,7 +132,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_data(args: argparse.Namespace) -> int:
     from univlat.data import report
+    from univlat.data.hub import resolve_dataset
     from univlat.tactile.layout import load_layout
+
+    if getattr(args, "paths", None) and args.data_command in ("info", "validate"):
+        args.paths = [resolve_dataset(p) for p in args.paths]
+    if args.data_command == "stats":
+        args.path = resolve_dataset(args.path)
 
     if args.data_command == "info":
         from univlat.eval.tables import TASK_TITLES
@@ -139,6 +149,11 @@ def cmd_data(args: argparse.Namespace) -> int:
         from univlat.data.lerobot import LeRobotDataset
 
         ds = LeRobotDataset(args.path)
+        if args.recompute:
+            from univlat.data.lerobot_stats import recompute_stats, write_stats
+
+            write_stats(ds.root, recompute_stats(ds, progress=not args.quiet))
+            ds = LeRobotDataset(args.path)
         print("| feature | dims | min | max | mean | std | q01 | q99 |")
         print("|---|---:|---:|---:|---:|---:|---:|---:|")
         for key, st in sorted(ds.stats().items()):
@@ -167,6 +182,22 @@ def cmd_data(args: argparse.Namespace) -> int:
 
         out = convert_dataset(args.src, args.dst, codec=args.codec)
         print(f"wrote LeRobot v3.0 dataset {out} (one `action` column, meta/modality.json)")
+        return 0
+    if args.data_command == "add-skin":
+        from univlat.data.skin_import import add_skin
+
+        rows = add_skin(args.dataset, args.stream, args.out, rate_hz=args.rate,
+                        max_age=args.max_age,
+                        layout=load_layout(args.layout) if args.layout else None)
+        print("| episode | device | samples | dropped | stale frames | frames before the "
+              "first sample |")
+        print("|---:|---|---:|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r.episode} | {r.device} | {r.samples} | {r.dropped} | {r.stale} | "
+                  f"{r.missing} |")
+        print(f"wrote {args.out}: {len({r.device for r in rows})} skin devices on "
+              f"{len({r.episode for r in rows})} episodes; {sum(r.dropped for r in rows)} "
+              f"samples dropped, {sum(r.stale for r in rows)} stale frames in all")
         return 0
     if args.data_command == "synthetic":
         from univlat.data.synthetic import make_backtap_episodes
@@ -233,7 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="embedded = pretrained MiniLM + EfficientNet-Lite0 shipped in packages; "
                    "toy = tiny random encoders for tests")
     t.add_argument("--data", nargs="+", default=["synthetic"], metavar="PATH",
-                   help="LeRobot dataset director(y/ies), one per task, or 'synthetic'")
+                   help="LeRobot datasets, one per task: directories or hub repo ids "
+                   "(user/name[@revision], from the local Hugging Face cache, downloaded when "
+                   "a network is there), or 'synthetic'")
     t.add_argument("--layout", default=None,
                    help="skin layout file (JSON/YAML); default: the JQ garment")
     t.add_argument("--deadband", type=float, default=2.0,
@@ -286,14 +319,20 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_train)
 
     dp = sub.add_parser("data", help="LeRobot datasets: info, stats, validate, convert, "
-                        "synthetic")
+                        "add-skin, synthetic")
     dsub = dp.add_subparsers(dest="data_command", required=True)
     di = dsub.add_parser("info", help="episodes, frames and duration per task")
-    di.add_argument("paths", nargs="+", metavar="PATH", help="LeRobot dataset directories")
+    di.add_argument("paths", nargs="+", metavar="PATH",
+                    help="LeRobot dataset directories or hub repo ids (user/name[@revision])")
     dst = dsub.add_parser("stats", help="per-feature statistics from meta/stats.json")
-    dst.add_argument("path", help="LeRobot dataset directory")
+    dst.add_argument("path", help="LeRobot dataset directory or hub repo id")
+    dst.add_argument("--recompute", action="store_true",
+                     help="rewrite meta/stats.json from the data first (every episode read, "
+                     "videos decoded; combined per episode as LeRobot 0.6.1 does)")
+    dst.add_argument("--quiet", action="store_true", help="no progress bar")
     dv = dsub.add_parser("validate", help="check datasets against the layout and the policy")
-    dv.add_argument("paths", nargs="+", metavar="PATH", help="LeRobot dataset directories")
+    dv.add_argument("paths", nargs="+", metavar="PATH",
+                    help="LeRobot dataset directories or hub repo ids")
     dv.add_argument("--layout", default=None, help="skin layout file (default: the JQ garment)")
     dv.add_argument("--deadband", type=finite_float(0.0), default=2.0,
                     help="counts above the baseline that count as touch (as in train)")
@@ -303,6 +342,23 @@ def build_parser() -> argparse.ArgumentParser:
     dc.add_argument("src", help="dataset to read (v2.1 or v3.0)")
     dc.add_argument("dst", help="v3.0 dataset to write (must not exist)")
     dc.add_argument("--codec", default="libsvtav1", help="video codec (libsvtav1, libx264)")
+    da = dsub.add_parser("add-skin", help="a copy of a dataset with a separately recorded "
+                         "skin stream aligned onto its frames",
+                         description="STREAM is a parquet file, one row per skin sample: "
+                         "episode_index (int64), device (string), timestamp (float64 s on the "
+                         "episode's clock, 0 at its first frame), counts (list of uint8 raw "
+                         "counts). Each frame takes each device's latest sample at or before "
+                         "it; videos are copied, not re-encoded.",
+                         formatter_class=HelpFormatter)
+    da.add_argument("dataset", help="LeRobot v3.0 dataset to extend")
+    da.add_argument("stream", help="the skin recording (parquet, see above)")
+    da.add_argument("--out", required=True, help="the new dataset (must not exist)")
+    da.add_argument("--rate", type=finite_float(1e-3), default=100.0,
+                    help="the skin's nominal sample rate (Hz), to count dropped samples")
+    da.add_argument("--max-age", type=finite_float(0.0), default=0.025,
+                    help="a frame whose latest sample is older than this (s) counts as stale")
+    da.add_argument("--layout", default=None,
+                    help="skin layout whose device channel counts the stream must match")
     dy = dsub.add_parser("synthetic", help="write the synthetic back-tap task as a LeRobot "
                          "dataset with raw skin counts",
                          formatter_class=HelpFormatter)
