@@ -131,3 +131,41 @@ def test_camera_views_are_taken_by_name_in_the_policys_order(recorded):
     assert any("'ego_view'" in p and "observation.images.ego_view_left" in p for p in problems)
     with pytest.raises(DatasetError, match="camera view 'wrist_view' missing"):
         load_episodes([root], pre, keys=wrong, progress=False)
+
+
+def test_deferred_frames_decode_per_episode_and_the_cache_maps_features(recorded, tmp_path,
+                                                                       monkeypatch):
+    """The training path holds no video: each episode's frames are decoded only to encode
+    them, the features come back memory-mapped, and a cache hit decodes nothing."""
+    import pickle
+
+    from univlat.config import make_config
+    from univlat.data.lerobot_source import EpisodeFrames
+    from univlat.model.backbone import build_backbone
+    from univlat.model.visual_cache import cache_visual_features
+
+    root, _ = recorded
+    eager = load_episodes([root], TactilePreprocessor(jq_garment()), progress=False)
+    lazy = load_episodes([root], TactilePreprocessor(jq_garment()), progress=False,
+                         defer_frames=True)
+    assert all(e.images is None and e.num_views == 2 for e in lazy)
+    handle = pickle.loads(pickle.dumps(lazy[1].frame_source))  # a data-loader worker's copy
+    np.testing.assert_array_equal(handle(), eager[1].images)
+    np.testing.assert_array_equal(lazy[1].tactile, eager[1].tactile)
+    cfg = make_config("tiny", "univlat", **{"backbone.kind": "toy"})
+    backbone = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
+    cache_visual_features(eager, backbone, progress=False)  # in memory, no cache
+    cache_visual_features(lazy, backbone, progress=False, cache_dir=tmp_path)
+    for a, b in zip(eager, lazy, strict=True):
+        assert isinstance(b.image_features.base, np.memmap) and b.images is None  # mapped
+        np.testing.assert_array_equal(np.asarray(b.image_features), a.image_features)
+        np.testing.assert_allclose(b.visual_latent, a.visual_latent, rtol=1e-6)
+
+    def no_decoding(self):
+        raise AssertionError("a cache hit must not decode video")
+
+    monkeypatch.setattr(EpisodeFrames, "__call__", no_decoding)
+    again = load_episodes([root], TactilePreprocessor(jq_garment()), progress=False,
+                          defer_frames=True)
+    cache_visual_features(again, backbone, progress=False, cache_dir=tmp_path)
+    np.testing.assert_array_equal(np.asarray(again[2].image_features), eager[2].image_features)

@@ -127,6 +127,38 @@ def test_two_cpu_processes_with_torchrun(tmp_path):
     assert len(_losses(tmp_path / "run")) == 3  # only the main process writes metrics
 
 
+def _windows(run_dir, rank):
+    rows = [json.loads(line) for line in
+            (run_dir / f"windows_rank{rank}.jsonl").read_text().splitlines()]
+    return {r["step"]: r["windows"] for r in rows}
+
+
+@pytest.mark.slow
+def test_two_processes_share_each_epoch_and_a_resume_keeps_the_order(tmp_path):
+    """120 windows, 2 processes x 2 per step, stopped at step 15 and resumed: in 30 steps
+    every window is read exactly once, in the order an uninterrupted run reads them."""
+    def train(out, steps, *extra):
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+               "--master_port", "29518", "-m", "univlat.cli", "train", "--backbone", "toy",
+               "--episodes", "2", "--frames", "60", "--steps", str(steps), "--batch-size", "4",
+               "--log-windows", "--quiet", "--no-tensorboard", "--out", str(out), *extra]
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+
+    train(tmp_path / "run", 15)
+    train(tmp_path / "run", 30, "--resume")
+    ranks = [_windows(tmp_path / "run", r) for r in (0, 1)]
+    assert sorted(ranks[0]) == sorted(ranks[1]) == list(range(1, 31))
+    seen = [w for r in ranks for ws in r.values() for w in ws]
+    # one epoch across the ranks and the resume: each window once (a resume that restarted
+    # the order, or ranks that overlapped, would read some twice)
+    assert sorted(seen) == list(range(120))
+    for r in (0, 1):  # and exactly the sampler's batches, from step 1 to 30
+        sampler = StepBatchSampler(120, 2, world=2, rank=r, seed=42)
+        assert [ranks[r][s] for s in range(1, 31)] == [sampler.batch(g) for g in range(30)]
+
+
 def test_cli_rejects_unknown_override_with_a_clear_message(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "univlat.cli", "train", "--backbone", "toy",
                            "--set", "head.nope=1", "--out", str(tmp_path)],

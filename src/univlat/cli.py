@@ -87,7 +87,7 @@ def _run_training(args: argparse.Namespace, cfg, dataset, normalizer, model) -> 
                       precision=args.precision, resume=args.resume, progress=not args.quiet,
                       tensorboard=not args.no_tensorboard,
                       init_head=Path(args.init_head) if args.init_head else None,
-                      on_nonfinite=args.on_nonfinite)
+                      on_nonfinite=args.on_nonfinite, log_windows=args.log_windows)
     _, last = train_policy(cfg, dataset, normalizer, run, model=model)
     losses = {k: round(v, 4) for k, v in last.items() if k.startswith("loss")}
     logging.getLogger("univlat").info("final losses: %s (all metrics: %s)", json.dumps(losses),
@@ -293,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="auto: bf16 where the GPU has it, else fp32")
     t.add_argument("--workers", type=bounded_int(0), default=0,
                    help="data loader worker processes")
+    t.add_argument("--log-windows", action="store_true",
+                   help="each process appends the windows it reads per step to "
+                   "OUT/windows_rank<r>.jsonl (to check sharding and resumed order)")
     t.add_argument("--log-every", type=bounded_int(1), default=10,
                    help="steps between logged metrics")
     t.add_argument("--save-every", type=bounded_int(1), default=1000,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,6 +22,21 @@ class Episode:
     extras: dict[str, np.ndarray] = field(default_factory=dict)  # per-frame labels, events
     task: str = ""
     source: str = ""  # where it came from (dataset + episode + file stamp): keys on-disk caches
+    # decodes `images` on demand (a picklable handle with a `views` count), so a loader need
+    # not hold every episode's frames: the feature cache reads them one episode at a time
+    frame_source: Callable[[], np.ndarray] | None = None
+
+    def frames(self) -> np.ndarray | None:
+        """(T, V, H, W, 3) uint8: the frames held, else decoded from `frame_source`."""
+        if self.images is not None:
+            return self.images
+        return None if self.frame_source is None else self.frame_source()
+
+    @property
+    def num_views(self) -> int | None:
+        if self.images is not None:
+            return int(self.images.shape[1])
+        return getattr(self.frame_source, "views", None)
 
     def __post_init__(self) -> None:
         T = len(self.state)

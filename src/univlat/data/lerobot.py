@@ -220,6 +220,9 @@ class LeRobotDataset:
             raise DatasetError(f"{self.root}: episode {ep.index}: unknown keys {unknown}; "
                                f"features are {sorted(self.features)}"
                                + (f", modality keys {sliced}" if sliced else ""))
+        out = {key: self._video(ep, key) for key in keys if key in self.video_keys}
+        if len(out) == len(keys):  # videos only: the data file need not be read
+            return out
         path = self.data_file(ep)
         cols = self._columns(path)
         if self.version == "v3.0":
@@ -227,10 +230,8 @@ class LeRobotDataset:
             sel = (cols["index"] >= lo) & (cols["index"] < hi)
         else:
             sel = np.ones(len(cols["index"]), dtype=bool)
-        out = {}
         for key in keys:
-            if key in self.video_keys:
-                out[key] = self._video(ep, key)
+            if key in out:
                 continue
             part = self._slice(key)
             column = key if part is None else part.column

@@ -10,6 +10,7 @@ GR00T checkpoint's modality config), the keys ending in those names, in that ord
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -84,13 +85,46 @@ def check_dataset(ds: LeRobotDataset, layout: SkinLayout, keys: DatasetKeys,
     return problems + camera_problems(ds, keys)
 
 
+@functools.lru_cache(maxsize=8)
+def _open_dataset(root: str) -> LeRobotDataset:
+    return LeRobotDataset(root)
+
+
+@dataclass(frozen=True)
+class EpisodeFrames:
+    """One episode's camera views, decoded when called: (T, V, H, W, 3) uint8. Picklable, so
+    a data-loader worker can decode them."""
+
+    root: str
+    episode: int
+    keys: tuple[str, ...]
+
+    @property
+    def views(self) -> int:
+        return len(self.keys)
+
+    def __call__(self) -> np.ndarray:
+        ds = _open_dataset(self.root)
+        arrays = ds.load_episode(self.episode, list(self.keys))
+        problems = episode_problems(ds, ds.episodes[self.episode], arrays)
+        sizes = {k: arrays[k].shape[1:] for k in self.keys}
+        if len(set(sizes.values())) > 1:
+            problems.append(f"{ds.root}: episode {ds.episodes[self.episode].index}: camera "
+                            f"views differ in size {sizes}; training needs one size")
+        if problems:
+            raise DatasetError("; ".join(problems))
+        return np.stack([arrays[k] for k in self.keys], axis=1)
+
+
 def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor,
                   keys: DatasetKeys | None = None, fit_region_scale: bool = True,
-                  progress: bool = True) -> list[Episode]:
+                  progress: bool = True, defer_frames: bool = False) -> list[Episode]:
     """Read every episode of every dataset; tactile features via `preprocessor`.
 
     With `fit_region_scale`, the per-region normalisation is fitted on these episodes first
-    (the preprocessor then carries it, to be saved with the checkpoint).
+    (the preprocessor then carries it, to be saved with the checkpoint). With `defer_frames`
+    no video is decoded here: each episode gets an `EpisodeFrames` handle instead, so memory
+    holds the state, actions and skin, not the frames.
     """
     keys = keys or DatasetKeys()
     layout = preprocessor.layout
@@ -104,12 +138,12 @@ def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor
     bar = tqdm(total=total, desc="reading episodes", unit="ep", disable=not progress)
     for ds in datasets:
         want = [keys.state, keys.action, *[keys.tactile(d) for d in layout.device_names],
-                *camera_keys(ds, keys)]
+                *([] if defer_frames else camera_keys(ds, keys))]
         unwired = UnwiredTally(layout, preprocessor.deadband, keys.baseline_frames)
         for i in range(len(ds.episodes)):
             arrays = ds.load_episode(i, want)
             problems = episode_problems(ds, ds.episodes[i], arrays, action_key=keys.action)
-            views = {k: arrays[k].shape[1:] for k in camera_keys(ds, keys)}
+            views = {k: arrays[k].shape[1:] for k in camera_keys(ds, keys) if k in arrays}
             if len(set(views.values())) > 1:
                 problems.append(f"{ds.root}: episode {ds.episodes[i].index}: camera views "
                                 f"differ in size {views}; training needs one size")
@@ -135,16 +169,18 @@ def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor
         preprocessor.fit_region_scale(frames, baselines=baselines)
     episodes = []
     for (ds, i, arrays), base, tact in zip(raw_eps, baselines, frames, strict=True):
-        views = np.stack([arrays[k] for k in camera_keys(ds, keys)], axis=1)  # (T, V, H, W, 3)
+        cams = camera_keys(ds, keys)
+        views = None if defer_frames else np.stack([arrays[k] for k in cams], axis=1)
         info = ds.episodes[i]
         stamp = ds.data_file(info).stat()
         episodes.append(Episode(
             instruction=info.tasks[0] if info.tasks else "",
             state=arrays[keys.state].astype(np.float32),
             action=arrays[keys.action].astype(np.float32),
-            tactile=preprocessor(tact, base).astype(np.float32), images=views,
+            tactile=preprocessor(tact, base).astype(np.float32), images=views,  # (T, V, H, W, 3)
             task=info.tasks[0] if info.tasks else ds.root.name,
-            source=f"{ds.root.resolve()}#{info.index}@{stamp.st_size}:{stamp.st_mtime_ns}"))
+            source=f"{ds.root.resolve()}#{info.index}@{stamp.st_size}:{stamp.st_mtime_ns}",
+            frame_source=EpisodeFrames(str(ds.root), i, tuple(cams)) if defer_frames else None))
     log.info("%d episodes, %d frames from %d dataset(s)", len(episodes),
              sum(len(e) for e in episodes), len(datasets))
     return episodes

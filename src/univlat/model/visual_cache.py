@@ -40,11 +40,11 @@ def _key(ep: Episode, backbone: VisionLanguageBackbone, transform: ViewTransform
 
 
 @torch.no_grad()
-def _encode(ep: Episode, backbone: VisionLanguageBackbone, transform: ViewTransform | None,
-            batch_frames: int, bar) -> np.ndarray:
+def _encode(images: np.ndarray, backbone: VisionLanguageBackbone,
+            transform: ViewTransform | None, batch_frames: int, bar) -> np.ndarray:
     chunks = []
-    for lo in range(0, len(ep), batch_frames):
-        imgs = torch.from_numpy(ep.images[lo : lo + batch_frames]).permute(0, 1, 4, 2, 3)
+    for lo in range(0, len(images), batch_frames):
+        imgs = torch.from_numpy(images[lo : lo + batch_frames]).permute(0, 1, 4, 2, 3)
         if transform is not None:
             imgs = transform(imgs)
         chunks.append(backbone.encode_images(imgs).half().cpu().numpy())
@@ -57,6 +57,7 @@ def keep_raw_frames(episodes: Sequence[Episode], transform: ViewTransform | None
     """For a trainable encoder: keep `images` (T, V, H, W, 3) uint8, in the deployment view
     transform when one is given (uint8 in, uint8 out, a few hundred frames at a time)."""
     for ep in episodes:
+        ep.images = ep.frames()
         if ep.images is None:
             raise ValueError(f"episode {ep.task!r} ({ep.source or 'no source'}): no frames; a "
                              "trainable image encoder needs the raw views")
@@ -87,7 +88,7 @@ def cache_visual_features(episodes: Sequence[Episode],
         if hasattr(backbone, "encode_visual_latents"):  # a frozen VLM fed raw frames
             _cache_frame_latents(episodes, backbone, cache_dir, progress)
         return
-    todo = [e for e in episodes if e.image_features is None and e.images is not None]
+    todo = [e for e in episodes if e.image_features is None and e.num_views is not None]
     bar = tqdm(total=sum(len(e) for e in todo), desc="encoding frames", unit="frame",
                disable=not progress)
     hits = 0
@@ -95,17 +96,23 @@ def cache_visual_features(episodes: Sequence[Episode],
         path = None
         if cache_dir is not None and ep.source:
             path = Path(cache_dir) / f"{_key(ep, backbone, transform)}.npy"
-        feats = _read_cached(path, ep.images.shape[:2])
+        feats = _read_cached(path, (len(ep), ep.num_views))  # a hit decodes no video
         if feats is not None:
-            ep.image_features = feats
             hits += 1
             bar.update(len(ep))
         else:
-            ep.image_features = _encode(ep, backbone, transform, batch_frames, bar)
-            _write_cached(path, ep.image_features)
-        mask = torch.ones(ep.image_features.shape[:2], dtype=torch.bool)
+            frames = ep.frames()
+            feats = _encode(frames, backbone, transform, batch_frames, bar)
+            _write_cached(path, feats)
+            feats = _read_cached(path, feats.shape[:2]) if path is not None else feats
+            if keep_images:
+                ep.images = frames
+        ep.image_features = feats  # (T, V, P, D) float16, memory-mapped from the cache
+        mask = torch.ones(feats.shape[:2], dtype=torch.bool)
         ep.visual_latent = backbone.visual_latent(
-            torch.from_numpy(ep.image_features), mask).numpy().astype(np.float32)
+            torch.from_numpy(np.array(feats)), mask).numpy().astype(np.float32)
+        if keep_images and ep.images is None:
+            ep.images = ep.frames()
         if not keep_images:
             ep.images = None
     bar.close()
@@ -130,8 +137,9 @@ def _cache_frame_latents(episodes: Sequence[Episode], backbone, cache_dir: str |
             bar.update(len(ep))
             continue
         parts = []
+        frames = ep.frames()
         for lo in range(0, len(ep), batch_frames):
-            parts.append(backbone.encode_visual_latents(ep.images[lo:lo + batch_frames]).numpy())
+            parts.append(backbone.encode_visual_latents(frames[lo:lo + batch_frames]).numpy())
             bar.update(min(batch_frames, len(ep) - lo))
         ep.visual_latent = np.concatenate(parts).astype(np.float32)
         _write_cached(path, ep.visual_latent)
@@ -139,10 +147,12 @@ def _cache_frame_latents(episodes: Sequence[Episode], backbone, cache_dir: str |
 
 
 def _read_cached(path: Path | None, leading: tuple[int, ...]) -> np.ndarray | None:
-    """A cached array whose leading dimensions match the episode (else it is stale)."""
+    """A cached array whose leading dimensions match the episode (else it is stale), memory-
+    mapped: windows read the frames they need, so the features of a dataset need not fit in
+    memory."""
     if path is None or not path.is_file():
         return None
-    arr = np.load(path)
+    arr = np.asarray(np.load(path, mmap_mode="r"))  # a plain view: no np.memmap overhead
     return arr if arr.shape[:len(leading)] == tuple(leading) else None
 
 

@@ -29,17 +29,21 @@ def layout_overrides(layout: SkinLayout) -> dict:
 def lerobot_training_inputs(paths: Sequence[str | Path], cfg: PolicyConfig, layout: SkinLayout,
                             encoder: VisionLanguageBackbone | ScratchImageEncoder,
                             deadband: float = 2.0, cache_dir: Path | bool | None = True,
-                            progress: bool = True, keys: DatasetKeys | None = None
-                            ) -> tuple[list[Episode], Normalizer]:
+                            progress: bool = True, keys: DatasetKeys | None = None,
+                            defer_frames: bool = True) -> tuple[list[Episode], Normalizer]:
     """Read datasets through the one skin path, encode frames once, fit the normaliser.
 
     With a trainable encoder (`encoder.needs_raw_frames`: backbone.kind 'scratch') frames are
     not encoded but kept as uint8 in the deployment view transform, and windows deliver them
     as `images` (B, V, 3, H, W).
     `cache_dir`: True for the default on-disk feature cache, a path, or False/None for none.
-    `keys`: the dataset's feature names (`keys.views`: the cameras the policy reads, in order)."""
+    `keys`: the dataset's feature names (`keys.views`: the cameras the policy reads, in order).
+    `defer_frames`: decode each episode's video only to encode it (False: every episode's
+    frames read first, the old way; `benchmarks/bench_data_memory.py` compares them)."""
     pre = TactilePreprocessor(layout, deadband=deadband)
-    episodes = load_episodes(paths, pre, keys=keys, progress=progress)
+    # frames decoded one episode at a time by the feature cache, never all held at once
+    episodes = load_episodes(paths, pre, keys=keys, progress=progress,
+                             defer_frames=defer_frames)
     size = cfg.backbone.image_size
     # a pretrained VLM brings its own image transforms (its processor); ours crop and resize
     pretrained = cfg.backbone.kind in ("qwen3vl", "paligemma")

@@ -52,6 +52,16 @@ class RunSettings:
     tensorboard: bool = True
     init_head: Path | None = None  # a released GR00T checkpoint whose action head to start from
     on_nonfinite: str = "stop"  # stop | skip: a NaN/Inf input, loss or gradient
+    # each rank appends the windows of every micro-batch it reads to windows_rank<r>.jsonl:
+    # which samples a step saw, across processes and resumes
+    log_windows: bool = False
+
+
+def _log_windows(path: Path, step: int, micro: int, batch: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        f.write(json.dumps({"step": step, "micro": micro,
+                            "windows": [int(w) for w in batch["window"]]}) + "\n")
 
 
 class NonFiniteTrainingError(ValueError):
@@ -135,6 +145,8 @@ def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normaliz
         step_ok, grad_norm = True, torch.tensor(0.0)
         for micro_i in range(opt_cfg.grad_accum):
             batch = next(batches)
+            if run.log_windows:
+                _log_windows(out_dir / f"windows_rank{rank}.jsonl", step + 1, micro_i, batch)
             found = _non_finite_inputs(dataset, batch)
             bad_input = _any_rank(accel, bool(found))  # every rank decides alike
             if bad_input:
