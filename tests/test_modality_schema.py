@@ -162,3 +162,19 @@ def test_a_modality_file_that_disagrees_with_the_features_is_named(written, tmp_
             "dtype": "float32", "shape": [2], "names": None}},
             modality={"action": {"motion_token": {"start": 0, "end": 2}}})
     assert not (tmp_path / "w").exists()
+
+
+def test_a_plain_lerobot_action_without_modality_reads_as_the_motion_tokens(tmp_path):
+    from univlat.data.lerobot_writer import LeRobotWriter
+
+    w = LeRobotWriter(tmp_path / "plain", 50, {
+        "observation.state": {"dtype": "float32", "shape": [46], "names": None},
+        "action": {"dtype": "float32", "shape": [64], "names": None}})
+    tokens = np.random.default_rng(0).uniform(-1, 1, (12, 64)).astype(np.float32)
+    w.add_episode({"observation.state": np.zeros((12, 46), np.float32), "action": tokens}, "t")
+    ds = LeRobotDataset(w.finalize())
+    assert not (ds.root / "meta/modality.json").exists() and ds.modality == {}
+    assert ds.feature("action.motion_token")["shape"] == [64]
+    np.testing.assert_array_equal(ds.load_episode(0, ["action.motion_token"])
+                                  ["action.motion_token"], tokens)
+    assert ds.feature("action.left_hand") is None  # only the motion tokens are implied

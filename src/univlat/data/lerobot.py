@@ -28,6 +28,7 @@ from univlat.data.modality import (
 )
 from univlat.data.video import VideoError, decode_video
 
+MOTION_TOKEN_KEY = "action.motion_token"
 AUTO_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 V3_DATA = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V3_VIDEO = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
@@ -125,7 +126,16 @@ class LeRobotDataset:
                 "slice_of": part.column}
 
     def _slice(self, key: str) -> Slice | None:
-        return None if key in self.features else modality_slice(self.modality, key)
+        if key in self.features:
+            return None
+        part = modality_slice(self.modality, key)
+        if part is None and key == MOTION_TOKEN_KEY and not self.modality.get("action") \
+                and "action" in self.features:
+            # a LeRobot dataset with one `action` and no modality.json: the action is the
+            # motion tokens (its width is checked against the policy's like any other)
+            width = int(np.prod(self.features["action"].get("shape", [1])))
+            part = Slice("action", 0, width)
+        return part
 
     @property
     def video_keys(self) -> list[str]:
