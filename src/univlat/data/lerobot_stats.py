@@ -104,18 +104,6 @@ def aggregate_stats(parts: Sequence[dict[str, list]]) -> dict[str, list]:
     return acc.result()
 
 
-def episode_stats_columns(record: dict, keys: Sequence[str]) -> dict[str, dict[str, list]]:
-    """{key: stats} of one episode from its `stats/<key>/<stat>` entries (the episodes
-    parquet's columns)."""
-    out: dict[str, dict[str, list]] = {}
-    for key in keys:
-        prefix = f"stats/{key}/"
-        found = {k[len(prefix):]: v for k, v in record.items() if k.startswith(prefix)}
-        if found:
-            out[key] = found
-    return out
-
-
 def recompute_stats(ds, progress: bool = True) -> dict[str, dict[str, list]]:
     """stats.json's content from the data of a `LeRobotDataset`: every numeric feature and
     video, episode by episode (videos decoded), combined as above. Holds one episode."""
