@@ -10,7 +10,8 @@ import torch
 from univlat.config import PolicyConfig, backbone_kind_for, make_config
 from univlat.model.policy import UniVLaTPolicy
 
-torch.set_num_threads(2)
+# under pytest-xdist every worker gets one thread: the workers already fill the cores
+torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)
 
 
 def tiny_config(variant: str = "univlat", **overrides) -> PolicyConfig:

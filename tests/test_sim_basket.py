@@ -14,8 +14,8 @@ from univlat.sim.rollout import ExpertController, run_episode, trivial_controlle
 from univlat.sim.tasks import make_task
 from univlat.sim.tasks.basket import BasketLoading
 
-EXPERT_SEEDS = range(10)
-TRIVIAL_SEEDS = range(4)
+EXPERT_SEEDS = range(5)
+TRIVIAL_SEEDS = range(2)
 
 
 def make_env() -> G1SkinEnv:

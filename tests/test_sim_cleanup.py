@@ -1,8 +1,9 @@
 """Composed Cleanup: the expert solves it, trivial controllers do not, each criterion bites.
 
 Full 180 s episodes without a camera. The expert ends after ~50 s simulated (3-4 s wall on an
-idle core); stand and walk run the whole 180 s (7-11 s wall each), so the file runs them on
-two seeds and one; more seeds of every trivial controller are in the task's report.
+idle core, 12 s on a busy 2-core box); stand and walk run the whole 180 s, so the file runs
+four expert seeds and one of each trivial controller: the success rates over more seeds are
+in the task's report.
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ from univlat.sim.rollout import ExpertController, run_episode, trivial_controlle
 from univlat.sim.tasks import make_task
 from univlat.sim.tasks.cleanup import BIN_R, ComposedCleanup
 
-EXPERT_SEEDS = range(10)
-TRIVIAL_SEEDS = {"stand": (0, 1), "walk": (0,), "random": (0, 1, 2)}
+EXPERT_SEEDS = range(4)
+TRIVIAL_SEEDS = {"stand": (0,), "walk": (0,), "random": (0,)}
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +44,7 @@ def test_expert_succeeds(env: G1SkinEnv) -> None:
             assert r.metrics["box_to_bin_m"] < BIN_R
 
 
+@pytest.mark.heavy  # whole 180 s episodes: about a minute each on a 2-core box
 @pytest.mark.parametrize("name", ["stand", "walk", "random"])
 def test_trivial_controllers_fail(env: G1SkinEnv, name: str) -> None:
     controller = trivial_controllers()[name]

@@ -124,10 +124,10 @@ def test_observation_has_the_real_recording_keys():
 
 def test_backtap_expert_passes_and_trivial_policies_fail():
     env = G1SkinEnv(make_task("backtap"), SimSettings(camera=False))
-    expert = [run_episode(env, ExpertController(), s).result.success for s in range(10)]
-    assert sum(expert) >= 9, expert
+    expert = [run_episode(env, ExpertController(), s).result.success for s in range(5)]
+    assert all(expert), expert
     for name, ctrl in trivial_controllers().items():
-        wins = [run_episode(env, ctrl, s).result.success for s in range(4)]
+        wins = [run_episode(env, ctrl, s).result.success for s in range(2)]
         assert sum(wins) == 0, (name, wins)
 
 

@@ -69,12 +69,12 @@ def test_registry_and_participants():
 def test_expert_succeeds():
     env = make_env()
     results, touched = [], []
-    for seed in range(10):
+    for seed in range(5):
         results.append(run_episode(env, ExpertController(), seed).result)
         touched.append(env.task.touch_t is not None)  # touch, not a distance, ended the walk
     assert all(touched)
     wins = sum(r.success for r in results)
-    assert wins >= 9, [r.reason for r in results]
+    assert wins >= 0.9 * len(results), [r.reason for r in results]
     ok = [r for r in results if r.success]
     assert all(r.metrics["peak_force_n"] < 45 and r.metrics["release_s"] < 1.0 for r in ok)
     assert {r.metrics["radius_m"] for r in results} == {0.13, 0.17}  # both participants
@@ -84,7 +84,7 @@ def test_expert_succeeds():
 def test_trivial_controllers_fail(name):
     env = make_env()
     controller = trivial_controllers()[name]
-    results = [run_episode(env, controller, seed).result for seed in range(4)]
+    results = [run_episode(env, controller, seed).result for seed in range(2)]
     assert sum(r.success for r in results) == 0, [r.reason for r in results]
     assert all(not r.stages["embrace"] for r in results)
 

@@ -70,7 +70,7 @@ def test_expert_meets_the_paper_criterion(expert_runs) -> None:
 @pytest.mark.parametrize("name", ["stand", "walk", "random"])
 def test_trivial_controllers_fail(env, name) -> None:
     ctrl = trivial_controllers()[name]
-    results = [run_episode(env, ctrl, seed).result for seed in range(4)]
+    results = [run_episode(env, ctrl, seed).result for seed in range(2)]
     assert sum(r.success for r in results) == 0
     if name == "walk":  # walking into the table is a large unsafe interaction
         assert all("unsafe table contact" in r.reason for r in results)

@@ -19,12 +19,14 @@ needs_low_end = pytest.mark.skipif(
 
 def run_under_low_end(test_file: str, selection: str, tmp_path: Path) -> None:
     """`pytest test_file -k selection` under transformers 5.5.4. The `kernels` package the
-    high end installs is hidden there: 5.5.4 cannot build its kernel table with it."""
+    high end installs is hidden there: 5.5.4 cannot build its kernel table with it. Plugin
+    autoload is off: the high end's huggingface_hub declares a pytest plugin that the low end's
+    huggingface_hub, first on the path, does not have."""
     shadow = tmp_path / "shadow" / "kernels"
     shadow.mkdir(parents=True)
     (shadow / "__init__.py").write_text("raise ImportError('hidden from transformers 5.5.4')\n")
     path = os.pathsep.join([str(shadow.parent), str(LOW_END), os.environ.get("PYTHONPATH", "")])
-    env = {**os.environ, "PYTHONPATH": path}
+    env = {**os.environ, "PYTHONPATH": path, "PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1"}
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
                            test_file, "-k", selection], env=env, capture_output=True,
                           text=True, timeout=600)
