@@ -217,8 +217,9 @@ def test_lerobot_training_keeps_uint8_frames_and_the_checkpoint_serves(tmp_path)
                                                    cache_dir=tmp_path / "cache", progress=False)
     assert not (tmp_path / "cache").exists()  # nothing to cache for a trainable encoder
     ep = episodes[0]
-    assert ep.image_features is None and ep.images.dtype == np.uint8
-    assert ep.images.shape == (60, 2, 64, 64, 3)
+    assert ep.image_features is None and ep.images is None  # streamed, not held
+    frames = ep.frames()  # in the deployment view transform
+    assert frames.dtype == np.uint8 and frames.shape == (60, 2, 64, 64, 3)
     assert "image_transform" in normalizer.extras
     dataset = WindowDataset(episodes, history=cfg.tactile.history,
                             horizon=cfg.prediction.horizon, chunk=cfg.head.action_horizon,

@@ -175,6 +175,7 @@ def test_batch_size_must_divide_over_processes_and_accumulation(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_demo_touch_is_necessary_and_sufficient(tmp_path):
     """The main job's claim, at a small scale: without touch the policy guesses the command;
     with touch it follows it."""
@@ -201,3 +202,20 @@ def test_gradient_accumulation_steps_the_optimiser_once_per_step(tmp_path):
     steps = {float(s["step"]) for s in opt["state"].values()}
     assert steps == {3.0}  # 6 micro-batches, 3 optimiser steps
     assert sorted(_losses(tmp_path)) == [1, 2, 3]
+
+
+def test_step_timer_splits_step_time_from_data_wait_on_a_fake_clock():
+    from univlat.train.trainer import StepTimer
+
+    now = [10.0]
+    timer = StepTimer(lambda: now[0])
+    for wait, compute in ((0.5, 1.5), (0.1, 1.9)):
+        timer.steps += 1
+        start = timer.clock()
+        now[0] += wait
+        timer.data_s += timer.clock() - start
+        now[0] += compute
+    assert timer.lap() == pytest.approx({"time/step_s": 2.0, "time/data_s": 0.3})
+    now[0] += 4.0
+    timer.steps += 1
+    assert timer.lap() == {"time/step_s": 4.0, "time/data_s": 0.0}  # a fresh interval

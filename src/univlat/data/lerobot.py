@@ -260,7 +260,17 @@ class LeRobotDataset:
             out[key] = arr
         return out
 
-    def _video(self, ep: EpisodeInfo, key: str) -> np.ndarray:
+    def video_frames(self, i: int, key: str, start: int, stop: int) -> np.ndarray:
+        """Frames [start, stop) of episode `i`'s camera `key`, (stop - start, H, W, 3) uint8:
+        a segment decoded from the keyframe before it, not the whole episode."""
+        ep = self.episodes[i]
+        if not 0 <= start < stop <= ep.length:
+            raise DatasetError(f"{self.root}: episode {ep.index}, key {key!r}: frames "
+                               f"[{start}, {stop}) outside the episode's {ep.length}")
+        return self._video(ep, key, (start, stop))
+
+    def _video(self, ep: EpisodeInfo, key: str,
+               frames: tuple[int, int] | None = None) -> np.ndarray:
         if self.version == "v3.0":
             r = ep.record
             path = self.root / self.info["video_path"].format(
@@ -272,8 +282,12 @@ class LeRobotDataset:
             path = self.root / self.info.get("video_path", V21_VIDEO).format(
                 episode_chunk=chunk, video_key=key, episode_index=ep.index)
             start, end = 0.0, None
+        expected = ep.length
+        if frames is not None:  # frame k of the episode sits at start + k / fps
+            end = start + frames[1] / self.fps if frames[1] < ep.length else end
+            start, expected = start + frames[0] / self.fps, frames[1] - frames[0]
         try:
-            return decode_video(path, start, end, expected=ep.length)
+            return decode_video(path, start, end, expected=expected)
         except VideoError as err:  # a DatasetError names the dataset, episode and key
             raise DatasetError(f"{self.root}: episode {ep.index}, key {key!r}: {err}") from err
 

@@ -115,6 +115,16 @@ class EpisodeFrames:
             raise DatasetError("; ".join(problems))
         return np.stack([arrays[k] for k in self.keys], axis=1)
 
+    def segment(self, start: int, stop: int) -> np.ndarray:
+        """Frames [start, stop) of every view, (stop - start, V, H, W, 3) uint8."""
+        ds = _open_dataset(self.root)
+        views = [ds.video_frames(self.episode, k, start, stop) for k in self.keys]
+        if len({v.shape for v in views}) > 1:
+            raise DatasetError(f"{ds.root}: episode {ds.episodes[self.episode].index}: camera "
+                               f"views differ in size {[v.shape[1:] for v in views]}; training "
+                               "needs one size")
+        return np.stack(views, axis=1)
+
 
 def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor,
                   keys: DatasetKeys | None = None, fit_region_scale: bool = True,

@@ -132,7 +132,9 @@ def decode_video(path: str | Path, start: float = 0.0, end: float | None = None,
                     continue
                 if end is not None and ts >= end - half:
                     break
-                out.append(frame.to_ndarray(format="rgb24"))
+                # one swscale thread: its thread pool deadlocks in a forked data-loader
+                # worker once the parent has converted a frame
+                out.append(frame.to_ndarray(format="rgb24", threads=1))
     except av.error.FFmpegError as err:
         raise VideoError(f"{path}: cannot decode ({err})") from err
     if expected is not None and len(out) != expected:

@@ -19,6 +19,14 @@ from torch.utils.data import Dataset
 from univlat.data.episodes import Episode
 from univlat.data.image_transforms import ViewTransform
 from univlat.data.normalize import Normalizer
+from univlat.data.streaming import (
+    RESIDENT_SEGMENTS,
+    SEGMENT_FRAMES,
+    SegmentCache,
+    SegmentPlan,
+    segment_frames_for,
+    streamable,
+)
 
 # batch key -> (the dataset key it comes from, frame offset of its k-th step from the anchor t)
 BATCH_KEY_ORIGIN = {
@@ -34,10 +42,16 @@ class WindowDataset(Dataset):
     def __init__(self, episodes: Sequence[Episode], history: int = 4, horizon: int = 4,
                  chunk: int = 40, normalizer: Normalizer | None = None,
                  image_transform: ViewTransform | None = None,
-                 state_dropout_prob: float = 0.0) -> None:
+                 state_dropout_prob: float = 0.0, segment_frames: int = SEGMENT_FRAMES,
+                 resident_segments: int = RESIDENT_SEGMENTS) -> None:
         """`state_dropout_prob`: the normalised state of a sample zeroed with this probability
         (GR00T's processor-level state dropout; Python's `random`, so the model's own random
-        stream is untouched and a resume restores it)."""
+        stream is untouched and a resume restores it).
+
+        Episodes that hold neither frames nor features but can decode segments of their video
+        are streamed (`univlat.data.streaming`): `plan` cuts them into `segment_frames`-frame
+        segments and each process holds at most `resident_segments` of them decoded; train
+        with a `SegmentBatchSampler` on `plan` so that batches find their segments held."""
         if not episodes:
             raise ValueError("WindowDataset: no episodes given")
         self.episodes = list(episodes)
@@ -48,6 +62,20 @@ class WindowDataset(Dataset):
         lengths = np.array([len(e) for e in self.episodes])
         self._ep = np.repeat(np.arange(len(self.episodes)), lengths)
         self._t = np.concatenate([np.arange(n) for n in lengths])
+        self.plan = (SegmentPlan(tuple(int(n) for n in lengths), segment_frames)
+                     if streamable(self.episodes) else None)
+        self.resident = resident_segments
+        self.segments = SegmentCache(resident_segments)
+
+    def _frames(self, ep_i: int, t: int) -> tuple[np.ndarray | None, int]:
+        """The raw views (n, V, H, W, 3) that hold anchor t and its futures, and the episode
+        frame their first row is: the held frames, or the decoded segment of t."""
+        ep = self.episodes[ep_i]
+        if ep.images is not None or self.plan is None:
+            return ep.images, 0
+        key = self.plan.key(ep_i, t)
+        return self.segments.get(key, lambda: segment_frames_for(
+            ep.frame_source, key, self.plan.length, self.horizon, len(ep))), key[1]
 
     def __len__(self) -> int:
         return len(self._ep)
@@ -77,12 +105,13 @@ class WindowDataset(Dataset):
             "state_future": torch.from_numpy(norm("state", ep.state[fut_c]).astype(np.float32)),
             "future_is_pad": torch.from_numpy(fut > T - 1),
         }
+        frames, first = (None, 0) if ep.image_features is not None else self._frames(ep_i, t)
         if ep.image_features is not None:
             sample["image_features"] = torch.from_numpy(ep.image_features[t].astype(np.float32))
-        elif ep.images is not None:
-            sample["images"] = torch.from_numpy(ep.images[t]).permute(0, 3, 1, 2).contiguous()
+        elif frames is not None:
+            sample["images"] = torch.from_numpy(frames[t - first]).permute(0, 3, 1, 2).contiguous()
             if ep.visual_latent is None:  # else the future targets are precomputed latents
-                sample["images_future"] = torch.from_numpy(ep.images[fut_c]).permute(
+                sample["images_future"] = torch.from_numpy(frames[fut_c - first]).permute(
                     0, 1, 4, 2, 3)
             if self.image_transform is not None:
                 for key in ("images", "images_future"):
@@ -93,7 +122,7 @@ class WindowDataset(Dataset):
                 ep.visual_latent[fut_c].astype(np.float32))
         if self.state_dropout_prob and random.random() < self.state_dropout_prob:
             sample["state"] = torch.zeros_like(sample["state"])
-        n_views = (ep.image_features if ep.image_features is not None else ep.images)
+        n_views = ep.image_features if ep.image_features is not None else frames
         if n_views is not None:
             sample["image_mask"] = torch.ones(n_views.shape[1], dtype=torch.bool)
         return sample

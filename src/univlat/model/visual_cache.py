@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 
 from univlat.data.episodes import Episode
 from univlat.data.image_transforms import ViewTransform
+from univlat.data.streaming import TransformedFrames
 from univlat.model.backbone import VisionLanguageBackbone
 from univlat.model.scratch_encoder import ScratchImageEncoder
 
@@ -53,10 +54,19 @@ def _encode(images: np.ndarray, backbone: VisionLanguageBackbone,
 
 
 def keep_raw_frames(episodes: Sequence[Episode], transform: ViewTransform | None,
-                    batch_frames: int = 256) -> None:
+                    batch_frames: int = 256, hold: bool = True) -> None:
     """For a trainable encoder: keep `images` (T, V, H, W, 3) uint8, in the deployment view
-    transform when one is given (uint8 in, uint8 out, a few hundred frames at a time)."""
+    transform when one is given (uint8 in, uint8 out, a few hundred frames at a time).
+
+    `hold=False`: episodes whose source decodes segments keep no frames; their source is
+    wrapped in the transform and windows stream them (`univlat.data.streaming`)."""
+    streamed = 0
     for ep in episodes:
+        if not hold and ep.images is None and hasattr(ep.frame_source, "segment"):
+            if transform is not None:
+                ep.frame_source = TransformedFrames(ep.frame_source, transform, batch_frames)
+            streamed += 1
+            continue
         ep.images = ep.frames()
         if ep.images is None:
             raise ValueError(f"episode {ep.task!r} ({ep.source or 'no source'}): no frames; a "
@@ -68,23 +78,27 @@ def keep_raw_frames(episodes: Sequence[Episode], transform: ViewTransform | None
             imgs = torch.from_numpy(ep.images[lo : lo + batch_frames]).permute(0, 1, 4, 2, 3)
             chunks.append(transform(imgs).permute(0, 1, 3, 4, 2).contiguous().numpy())
         ep.images = np.concatenate(chunks)
-    log.info("%d episodes keep their frames for an encoder that reads them (%.0f MiB uint8)",
-             len(episodes), sum(e.images.nbytes for e in episodes) / 2**20)
+    if streamed:
+        log.info("%d episodes stream their frames to an encoder that reads them", streamed)
+    held = [e for e in episodes if e.images is not None]
+    if held:
+        log.info("%d episodes keep their frames for an encoder that reads them (%.0f MiB "
+                 "uint8)", len(held), sum(e.images.nbytes for e in held) / 2**20)
 
 
 def cache_visual_features(episodes: Sequence[Episode],
                           backbone: VisionLanguageBackbone | ScratchImageEncoder,
                           batch_frames: int = 32, keep_images: bool = False,
                           progress: bool = True, transform: ViewTransform | None = None,
-                          cache_dir: str | Path | None = None) -> None:
+                          cache_dir: str | Path | None = None, hold_frames: bool = True) -> None:
     """Fill `image_features` (T, V, P, D) float16 and `visual_latent` (T, D) in place.
 
     `transform` is the deployment (centre-crop) view transform; `cache_dir` enables the on-disk
     cache for episodes that know their `source`. For a backbone that `needs_raw_frames` this
-    is `keep_raw_frames` instead (no features, no cache).
+    is `keep_raw_frames` instead (no features, no cache; `hold_frames=False` streams them).
     """
     if getattr(backbone, "needs_raw_frames", False):
-        keep_raw_frames(episodes, transform)
+        keep_raw_frames(episodes, transform, hold=hold_frames)
         if hasattr(backbone, "encode_visual_latents"):  # a frozen VLM fed raw frames
             _cache_frame_latents(episodes, backbone, cache_dir, progress)
         return

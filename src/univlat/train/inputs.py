@@ -38,8 +38,9 @@ def lerobot_training_inputs(paths: Sequence[str | Path], cfg: PolicyConfig, layo
     as `images` (B, V, 3, H, W).
     `cache_dir`: True for the default on-disk feature cache, a path, or False/None for none.
     `keys`: the dataset's feature names (`keys.views`: the cameras the policy reads, in order).
-    `defer_frames`: decode each episode's video only to encode it (False: every episode's
-    frames read first, the old way; `benchmarks/bench_data_memory.py` compares them)."""
+    `defer_frames`: decode each episode's video only to encode it, and a trainable encoder's
+    windows stream their frames (False: every episode's frames read first and held, the old
+    way; `benchmarks/bench_data_memory.py` compares them)."""
     pre = TactilePreprocessor(layout, deadband=deadband)
     # frames decoded one episode at a time by the feature cache, never all held at once
     episodes = load_episodes(paths, pre, keys=keys, progress=progress,
@@ -51,7 +52,7 @@ def lerobot_training_inputs(paths: Sequence[str | Path], cfg: PolicyConfig, layo
     if cache_dir is True:
         cache_dir = Path(default_cache_dir())
     cache_visual_features(episodes, encoder, progress=progress, transform=transform,
-                          cache_dir=cache_dir or None)
+                          cache_dir=cache_dir or None, hold_frames=not defer_frames)
     if pretrained:  # q01/q99: GR00T clips, pi0.5 does not
         mode = "quantile" if cfg.backbone.kind == "qwen3vl" else "quantile_unclipped"
         normalizer = Normalizer.fit(episodes, {"state": mode, "action": mode,

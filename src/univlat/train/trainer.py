@@ -7,6 +7,8 @@ import json
 import logging
 import random
 import shutil
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +21,7 @@ from tqdm.auto import tqdm
 
 from univlat.config import PolicyConfig
 from univlat.data.normalize import Normalizer
+from univlat.data.streaming import SegmentBatchSampler
 from univlat.data.windows import WindowDataset, collate_windows
 from univlat.model.backbone import VisionLanguageBackbone
 from univlat.model.policy import Policy, build_policy
@@ -122,8 +125,13 @@ def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normaliz
     model, optimizer = accel.prepare(model, optimizer)
     policy: Policy = accel.unwrap_model(model)
 
-    sampler = StepBatchSampler(len(dataset), micro, world, rank, opt_cfg.seed,
-                               start=start * opt_cfg.grad_accum)
+    if getattr(dataset, "plan", None) is not None:  # streamed frames: segment-local batches
+        sampler = SegmentBatchSampler(dataset.plan, micro, world, rank, opt_cfg.seed,
+                                      start=start * opt_cfg.grad_accum,
+                                      workers=run.num_workers, resident=dataset.resident)
+    else:
+        sampler = StepBatchSampler(len(dataset), micro, world, rank, opt_cfg.seed,
+                                   start=start * opt_cfg.grad_accum)
     loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_windows,
                         num_workers=run.num_workers, persistent_workers=run.num_workers > 0,
                         generator=torch.Generator().manual_seed(opt_cfg.seed))  # not the global RNG
@@ -138,13 +146,17 @@ def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normaliz
                disable=not (run.progress and accel.is_main_process), desc=f"train {cfg.variant}")
     last: dict[str, float] = {}
     skipped = 0
+    timer = StepTimer(time.perf_counter)
     model.train()
     for step in bar:
+        timer.steps += 1
         log_now = (step + 1) % run.log_every == 0 or step + 1 == opt_cfg.steps
         sums: dict[str, torch.Tensor] = {}
         step_ok, grad_norm = True, torch.tensor(0.0)
         for micro_i in range(opt_cfg.grad_accum):
+            waited = timer.clock()
             batch = next(batches)
+            timer.data_s += timer.clock() - waited
             if run.log_windows:
                 _log_windows(out_dir / f"windows_rank{rank}.jsonl", step + 1, micro_i, batch)
             found = _non_finite_inputs(dataset, batch)
@@ -187,6 +199,7 @@ def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normaliz
             values = accel.reduce(torch.stack([sums[k].to(accel.device) for k in keys]), "mean")
             last = {k: float(v) for k, v in zip(keys, values.tolist(), strict=True)}
             last["lr"] = scheduler.get_last_lr()[0]
+            last.update(timer.lap())  # this process's: seconds per step, and waiting for data
             writer.write(step + 1, last)
             if "loss" in last:
                 bar.set_postfix(loss=f"{last['loss']:.4f}", act=f"{last['loss_action']:.4f}")
@@ -196,6 +209,27 @@ def train_policy(cfg: PolicyConfig, dataset: WindowDataset, normalizer: Normaliz
     writer.close()
     accel.wait_for_everyone()
     return policy, last
+
+
+@dataclass
+class StepTimer:
+    """Where the steps since the last log went: `time/step_s` per step, of which
+    `time/data_s` waiting for the next batch (LeRobot logs the same pair)."""
+
+    clock: Callable[[], float]
+    data_s: float = 0.0
+    steps: int = 0
+    start: float | None = None
+
+    def __post_init__(self) -> None:
+        self.start = self.clock()
+
+    def lap(self) -> dict[str, float]:
+        now = self.clock()
+        n = max(1, self.steps)
+        out = {"time/step_s": (now - self.start) / n, "time/data_s": self.data_s / n}
+        self.start, self.data_s, self.steps = now, 0.0, 0
+        return out
 
 
 def parameter_groups(model: torch.nn.Module, weight_decay: float, decay_all: bool = False
