@@ -3,6 +3,12 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; before anything imports mujoco
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # under pytest-xdist the workers already fill the cores: one thread each, set before torch
+    # loads so that every thread (a server's too) gets it, not only the one that calls
+    # torch.set_num_threads (a served inference must equal the direct one bit for bit)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import pytest
 import torch
@@ -10,7 +16,6 @@ import torch
 from univlat.config import PolicyConfig, backbone_kind_for, make_config
 from univlat.model.policy import UniVLaTPolicy
 
-# under pytest-xdist every worker gets one thread: the workers already fill the cores
 torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)
 
 

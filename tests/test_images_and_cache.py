@@ -54,3 +54,14 @@ def test_windows_apply_the_training_view_transform_to_raw_frames():
     s = ds[3]
     assert s["images"].shape == (2, 3, 48, 48) and s["images_future"].shape == (4, 2, 3, 48, 48)
     assert s["images"].dtype == torch.uint8
+
+
+def test_uint8_views_take_the_uint8_path_within_two_grey_levels_of_the_float_one():
+    g = torch.Generator().manual_seed(0)
+    for shape, tr in (((4, 2, 3, 48, 64), ViewTransform(size=32, resize=40)),
+                      ((3, 3, 30, 30), ViewTransform(size=36, resize=30))):
+        views = torch.randint(0, 256, shape, dtype=torch.uint8, generator=g)
+        fast = tr(views)
+        slow = tr(views.float()).round().clamp(0, 255).to(torch.uint8)
+        assert fast.dtype == torch.uint8 and fast.shape == slow.shape and fast.is_contiguous()
+        assert (fast.int() - slow.int()).abs().max() <= 2

@@ -258,7 +258,9 @@ def test_gr00t_zmq_endpoints_and_errors(service):
         action, info = client.call("get_action", {"observation": nested(obs)})
         assert info["policy_timing"]["infer_ms"] > 0
         assert action["motion_token"].shape == (1, 40, 64)
-        np.testing.assert_array_equal(action["motion_token"][0], direct)
+        # the server infers on its own thread, where a kernel may split its sums otherwise
+        # (seen under pytest-xdist as 1e-7 differences): equal up to float rounding
+        np.testing.assert_allclose(action["motion_token"][0], direct, rtol=0, atol=1e-5)
         assert client.infer(obs)["actions"].shape == (40, 64)  # the flat schema too
         with pytest.raises(RuntimeError, match="unknown endpoint"):
             client.call("fly")

@@ -183,3 +183,33 @@ def test_training_streams_frames_through_workers_in_the_planned_order(recorded, 
             (tmp_path / "run" / "windows_rank0.jsonl").read_text().splitlines()]
     sampler = SegmentBatchSampler(ds.plan, 4, seed=cfg.optim.seed, workers=2, resident=2)
     assert [r["windows"] for r in rows] == [sampler.batch(g) for g in range(6)]
+
+
+@pytest.mark.slow
+def test_two_processes_stream_disjoint_windows_in_the_planned_order(recorded, tmp_path,
+                                                                   request):
+    """`univlat train` on 2 processes x 2 data-loader workers of streamed frames: no window
+    is read twice across the ranks, and each rank reads its planned batches."""
+    import json
+    import os
+
+    if request.node.callspec.params["recorded"] != "libx264":
+        pytest.skip("one codec is enough for the process test")
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--master_port", "29519", "-m", "univlat.cli", "train", "--data", str(recorded),
+           "--variant", "diffusion_policy", "--preset", "tiny", "--steps", "8",
+           "--batch-size", "4", "--workers", "2", "--log-windows", "--quiet",
+           "--no-tensorboard", "--no-visual-cache", "--set", "backbone.image_size=32",
+           "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ranks = [[json.loads(line)["windows"] for line in
+              (out / f"windows_rank{r}.jsonl").read_text().splitlines()] for r in (0, 1)]
+    seen = [w for rank in ranks for batch in rank for w in batch]
+    assert len(seen) == 2 * 8 * 2 and len(set(seen)) == len(seen)  # 270 windows: no wrap
+    plan = SegmentPlan((90, 90, 90))
+    for r in (0, 1):
+        sampler = SegmentBatchSampler(plan, 2, world=2, rank=r, seed=42, workers=2)
+        assert ranks[r] == [sampler.batch(g) for g in range(8)]

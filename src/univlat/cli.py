@@ -292,7 +292,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"],
                    help="auto: bf16 where the GPU has it, else fp32")
     t.add_argument("--workers", type=bounded_int(0), default=0,
-                   help="data loader worker processes")
+                   help="data loader worker processes (an encoder that reads pixels, the "
+                   "from-scratch baseline's or Qwen3-VL's, has its video decoded in them, 50-frame "
+                   "segments at a time; 0: in the training process)")
     t.add_argument("--log-windows", action="store_true",
                    help="each process appends the windows it reads per step to "
                    "OUT/windows_rank<r>.jsonl (to check sharding and resumed order)")

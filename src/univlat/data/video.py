@@ -48,8 +48,10 @@ class VideoStreamWriter:
     def _open(self, H: int, W: int) -> None:
         av = _av()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        options = {"crf": str(self.crf), "g": "2"} if self.codec == "libsvtav1" \
-            else {"crf": str(self.crf)}
+        # a keyframe every 2 frames, LeRobot's default for every codec: a reader that seeks
+        # (LeRobot's, per window; ours, per 50-frame segment) decodes at most one frame it
+        # does not need
+        options = {"crf": str(self.crf), "g": "2"}
         self._container = av.open(str(self.path), "w")
         self._stream = self._container.add_stream(self.codec, rate=self.fps, options=options)
         self._stream.width, self._stream.height, self._stream.pix_fmt = W, H, "yuv420p"

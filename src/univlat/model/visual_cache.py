@@ -35,8 +35,12 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("UNIVLAT_CACHE", Path.home() / ".cache" / "univlat")) / "visual"
 
 
+# bumped when what a transform computes changes under the same settings (2: uint8 resizes)
+CACHE_VERSION = 2
+
+
 def _key(ep: Episode, backbone: VisionLanguageBackbone, transform: ViewTransform | None) -> str:
-    text = f"{backbone.cache_identity()}|{transform}|{ep.source}"
+    text = f"v{CACHE_VERSION}|{backbone.cache_identity()}|{transform}|{ep.source}"
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
