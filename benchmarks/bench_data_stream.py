@@ -94,9 +94,8 @@ def child(root: str, mode: str, pixels: int, workers: int) -> None:
     import torch
     from torch.utils.data import DataLoader
 
-    from univlat.data.streaming import SegmentBatchSampler
     from univlat.data.windows import WindowDataset, collate_windows
-    from univlat.train.schedule import StepBatchSampler
+    from univlat.train.schedule import SegmentBatchSampler, StepBatchSampler
 
     torch.set_num_threads(1)
     t = time.perf_counter()

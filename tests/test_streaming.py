@@ -16,18 +16,13 @@ from univlat.data.image_transforms import ViewTransform
 from univlat.data.lerobot import DatasetError, LeRobotDataset
 from univlat.data.lerobot_source import load_episodes
 from univlat.data.report import episodes_to_lerobot
-from univlat.data.streaming import (
-    SegmentBatchSampler,
-    SegmentCache,
-    SegmentPlan,
-    TransformedFrames,
-)
+from univlat.data.streaming import SegmentCache, SegmentPlan, TransformedFrames
 from univlat.data.synthetic import make_backtap_episodes
 from univlat.data.windows import WindowDataset
 from univlat.model.visual_cache import keep_raw_frames
 from univlat.tactile.layout import jq_garment
 from univlat.tactile.preprocess import TactilePreprocessor
-from univlat.train.schedule import StepBatchSampler
+from univlat.train.schedule import SegmentBatchSampler, StepBatchSampler
 
 pytest.importorskip("pyarrow")
 pytest.importorskip("av")

@@ -3,8 +3,9 @@ frames, each decoded once per epoch (sequentially, from the keyframe before it) 
 data-loader worker that serves its windows.
 
 Decoding a window's frames with a seek each (what LeRobot's reader does) costs ten seeks and
-decodes per window. Here the order of windows is planned so that a worker's batches come from a
-few resident segments at a time: the epoch's segments are shuffled and dealt to the
+decodes per window. Here the order of windows is planned
+(`univlat.train.schedule.SegmentBatchSampler`) so that a worker's batches come from a few
+resident segments at a time: the epoch's segments are shuffled and dealt to the
 (rank, worker) streams, each stream takes them `resident` at a time, and the windows of those
 `resident` segments are shuffled together. So
 
@@ -26,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch.utils.data import Sampler
 
 from univlat.data.image_transforms import ViewTransform
 
@@ -93,83 +93,6 @@ class SegmentPlan:
     def key(self, episode: int, t: int) -> tuple[int, int]:
         """(episode, first anchor) of the segment holding anchor t."""
         return episode, t - t % self.length
-
-
-class SegmentBatchSampler(Sampler[list[int]]):
-    """Micro-batch g of rank r, like `StepBatchSampler`, but planned for segment locality: the
-    batches a data-loader worker receives (g % workers) come from one stream of segments.
-
-    Global micro-batch B = g * world + r covers epoch positions [B * micro, (B + 1) * micro),
-    as in `StepBatchSampler`, so the ranks together read each window once per epoch."""
-
-    def __init__(self, plan: SegmentPlan, micro_batch: int, world: int = 1, rank: int = 0,
-                 seed: int = 42, start: int = 0, workers: int = 0,
-                 resident: int = RESIDENT_SEGMENTS) -> None:
-        if micro_batch < 1:
-            raise ValueError(f"micro batch size must be >= 1, got {micro_batch}")
-        if resident < 1:
-            raise ValueError(f"resident segments: expected >= 1, got {resident}")
-        self.plan, self.micro, self.world, self.rank = plan, micro_batch, world, rank
-        self.seed, self.start, self.resident = seed, start, resident
-        self.workers = max(1, workers)
-        self.n = int(sum(plan.lengths))
-        self._orders: dict[int, np.ndarray] = {}
-
-    def stream_of(self, positions: np.ndarray) -> np.ndarray:
-        """The (rank, worker) stream, rank * workers + worker, serving each epoch position."""
-        B = positions // self.micro
-        return (B % self.world) * self.workers + (B // self.world) % self.workers
-
-    def epoch_order(self, epoch: int) -> np.ndarray:
-        """The window index at every position of the epoch: a permutation of all windows."""
-        rng = np.random.default_rng([self.seed, epoch])
-        firsts, counts, _ = self.plan.segments()
-        n_streams = self.world * self.workers
-        load = np.zeros(n_streams, dtype=np.int64)
-        dealt: list[list[int]] = [[] for _ in range(n_streams)]
-        for s in rng.permutation(len(firsts)):  # each to the stream with the fewest windows
-            k = int(np.argmin(load))
-            dealt[k].append(int(s))
-            load[k] += counts[s]
-        sequences = []
-        for segs in dealt:
-            parts = []
-            for lo in range(0, len(segs), self.resident):  # `resident` segments at a time
-                block = np.concatenate([np.arange(firsts[s], firsts[s] + counts[s])
-                                        for s in segs[lo:lo + self.resident]])
-                parts.append(rng.permutation(block))
-            sequences.append(np.concatenate(parts) if parts else np.zeros(0, np.int64))
-        order = np.empty(self.n, dtype=np.int64)
-        owner = self.stream_of(np.arange(self.n))
-        spill = []  # the streams' windows beyond their share of positions
-        free = []  # positions left when a stream has fewer windows than positions
-        for k, seq in enumerate(sequences):
-            slots = np.flatnonzero(owner == k)
-            m = min(len(slots), len(seq))
-            order[slots[:m]] = seq[:m]
-            spill.append(seq[m:])
-            free.append(slots[m:])
-        order[np.sort(np.concatenate(free))] = np.concatenate(spill)
-        return order
-
-    def _index(self, pos: int) -> int:
-        epoch, i = divmod(pos, self.n)
-        if epoch not in self._orders:
-            self._orders = {epoch: self.epoch_order(epoch)}
-        return int(self._orders[epoch][i])
-
-    def batch(self, g: int) -> list[int]:
-        base = (g * self.world + self.rank) * self.micro
-        return [self._index(base + j) for j in range(self.micro)]
-
-    def __iter__(self):
-        g = self.start
-        while True:
-            yield self.batch(g)
-            g += 1
-
-    def __len__(self) -> int:  # infinite stream; a DataLoader only needs a number
-        return 2**31 - 1
 
 
 class SegmentCache:

@@ -21,7 +21,6 @@ from tqdm.auto import tqdm
 
 from univlat.config import PolicyConfig
 from univlat.data.normalize import Normalizer
-from univlat.data.streaming import SegmentBatchSampler
 from univlat.data.windows import WindowDataset, collate_windows
 from univlat.model.backbone import VisionLanguageBackbone
 from univlat.model.policy import Policy, build_policy
@@ -35,7 +34,7 @@ from univlat.train.checkpoint import (
     write_latest_pointer,
 )
 from univlat.train.metrics import MetricsWriter
-from univlat.train.schedule import StepBatchSampler, lr_factor
+from univlat.train.schedule import SegmentBatchSampler, StepBatchSampler, lr_factor
 
 log = logging.getLogger(__name__)
 
