@@ -90,6 +90,15 @@ def _open_dataset(root: str) -> LeRobotDataset:
     return LeRobotDataset(root)
 
 
+def _view_size_problems(ds: LeRobotDataset, i: int, views: dict[str, np.ndarray]) -> list[str]:
+    """Training stacks the cameras: they must share one size."""
+    sizes = {k: v.shape[1:] for k, v in views.items()}
+    if len(set(sizes.values())) <= 1:
+        return []
+    return [f"{ds.root}: episode {ds.episodes[i].index}: camera views differ in size {sizes}; "
+            "training needs one size"]
+
+
 @dataclass(frozen=True)
 class EpisodeFrames:
     """One episode's camera views, decoded when called: (T, V, H, W, 3) uint8. Picklable, so
@@ -107,10 +116,7 @@ class EpisodeFrames:
         ds = _open_dataset(self.root)
         arrays = ds.load_episode(self.episode, list(self.keys))
         problems = episode_problems(ds, ds.episodes[self.episode], arrays)
-        sizes = {k: arrays[k].shape[1:] for k in self.keys}
-        if len(set(sizes.values())) > 1:
-            problems.append(f"{ds.root}: episode {ds.episodes[self.episode].index}: camera "
-                            f"views differ in size {sizes}; training needs one size")
+        problems += _view_size_problems(ds, self.episode, arrays)
         if problems:
             raise DatasetError("; ".join(problems))
         return np.stack([arrays[k] for k in self.keys], axis=1)
@@ -118,12 +124,11 @@ class EpisodeFrames:
     def segment(self, start: int, stop: int) -> np.ndarray:
         """Frames [start, stop) of every view, (stop - start, V, H, W, 3) uint8."""
         ds = _open_dataset(self.root)
-        views = [ds.video_frames(self.episode, k, start, stop) for k in self.keys]
-        if len({v.shape for v in views}) > 1:
-            raise DatasetError(f"{ds.root}: episode {ds.episodes[self.episode].index}: camera "
-                               f"views differ in size {[v.shape[1:] for v in views]}; training "
-                               "needs one size")
-        return np.stack(views, axis=1)
+        views = {k: ds.video_frames(self.episode, k, start, stop) for k in self.keys}
+        problems = _view_size_problems(ds, self.episode, views)
+        if problems:
+            raise DatasetError(problems[0])
+        return np.stack([views[k] for k in self.keys], axis=1)
 
 
 def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor,
@@ -153,10 +158,8 @@ def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor
         for i in range(len(ds.episodes)):
             arrays = ds.load_episode(i, want)
             problems = episode_problems(ds, ds.episodes[i], arrays, action_key=keys.action)
-            views = {k: arrays[k].shape[1:] for k in camera_keys(ds, keys) if k in arrays}
-            if len(set(views.values())) > 1:
-                problems.append(f"{ds.root}: episode {ds.episodes[i].index}: camera views "
-                                f"differ in size {views}; training needs one size")
+            problems += _view_size_problems(
+                ds, i, {k: arrays[k] for k in camera_keys(ds, keys) if k in arrays})
             if problems:
                 more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
                 raise DatasetError("; ".join(problems[:3]) + more + "; `univlat data "

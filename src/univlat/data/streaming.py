@@ -54,13 +54,17 @@ class TransformedFrames:
         return self._apply(self.source.segment(start, stop))
 
     def _apply(self, frames: np.ndarray) -> np.ndarray:
-        """(T, V, H, W, 3) uint8 -> (T, V, size, size, 3) uint8, a few hundred frames at a
-        time."""
-        out = []
-        for lo in range(0, len(frames), self.batch_frames):
-            imgs = torch.from_numpy(frames[lo:lo + self.batch_frames]).permute(0, 1, 4, 2, 3)
-            out.append(self.transform(imgs).permute(0, 1, 3, 4, 2).contiguous().numpy())
-        return np.concatenate(out)
+        return transform_views(frames, self.transform, self.batch_frames)
+
+
+def transform_views(frames: np.ndarray, transform: ViewTransform,
+                    batch_frames: int = 256) -> np.ndarray:
+    """(T, V, H, W, 3) uint8 -> (T, V, size, size, 3) uint8, a few hundred frames at a time."""
+    out = []
+    for lo in range(0, len(frames), batch_frames):
+        imgs = torch.from_numpy(frames[lo:lo + batch_frames]).permute(0, 1, 4, 2, 3)
+        out.append(transform(imgs).permute(0, 1, 3, 4, 2).contiguous().numpy())
+    return np.concatenate(out)
 
 
 @dataclass(frozen=True)

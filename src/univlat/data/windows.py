@@ -64,8 +64,12 @@ class WindowDataset(Dataset):
         self._t = np.concatenate([np.arange(n) for n in lengths])
         self.plan = (SegmentPlan(tuple(int(n) for n in lengths), segment_frames)
                      if streamable(self.episodes) else None)
-        self.resident = resident_segments
         self.segments = SegmentCache(resident_segments)
+
+    @property
+    def resident(self) -> int:
+        """Decoded segments a process holds at most (the sampler plans batches for it)."""
+        return self.segments.capacity
 
     def _frames(self, ep_i: int, t: int) -> tuple[np.ndarray | None, int]:
         """The raw views (n, V, H, W, 3) that hold anchor t and its futures, and the episode

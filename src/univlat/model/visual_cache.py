@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from univlat.data.episodes import Episode
 from univlat.data.image_transforms import ViewTransform
-from univlat.data.streaming import TransformedFrames
+from univlat.data.streaming import TransformedFrames, transform_views
 from univlat.model.backbone import VisionLanguageBackbone
 from univlat.model.scratch_encoder import ScratchImageEncoder
 
@@ -75,13 +75,8 @@ def keep_raw_frames(episodes: Sequence[Episode], transform: ViewTransform | None
         if ep.images is None:
             raise ValueError(f"episode {ep.task!r} ({ep.source or 'no source'}): no frames; a "
                              "trainable image encoder needs the raw views")
-        if transform is None:
-            continue
-        chunks = []
-        for lo in range(0, len(ep), batch_frames):
-            imgs = torch.from_numpy(ep.images[lo : lo + batch_frames]).permute(0, 1, 4, 2, 3)
-            chunks.append(transform(imgs).permute(0, 1, 3, 4, 2).contiguous().numpy())
-        ep.images = np.concatenate(chunks)
+        if transform is not None:
+            ep.images = transform_views(ep.images, transform, batch_frames)
     if streamed:
         log.info("%d episodes stream their frames to an encoder that reads them", streamed)
     held = [e for e in episodes if e.images is not None]
