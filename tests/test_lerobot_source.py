@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from univlat.config import JQ_REGION_DIMS
 from univlat.data.lerobot_source import load_episodes
@@ -169,3 +170,83 @@ def test_deferred_frames_decode_per_episode_and_the_cache_maps_features(recorded
                           defer_frames=True)
     cache_visual_features(again, backbone, progress=False, cache_dir=tmp_path)
     np.testing.assert_array_equal(np.asarray(again[2].image_features), eager[2].image_features)
+
+
+def _mapped(arr) -> bool:
+    while arr is not None:
+        if isinstance(arr, np.memmap):
+            return True
+        arr = arr.base
+    return False
+
+
+def test_column_cache_maps_the_same_columns_and_a_hit_reads_no_data_file(recorded, tmp_path,
+                                                                        monkeypatch, caplog):
+    """State, actions and skin features come back memory-mapped from one file per episode,
+    equal to an in-memory read; a second read with the same settings opens those files (no
+    parquet read, the same region scale, the same warnings); a changed setting or data file
+    reads the data again."""
+    import logging
+    import os
+
+    from univlat.data.lerobot import LeRobotDataset
+
+    root, _ = recorded
+    held_pre = TactilePreprocessor(jq_garment())
+    held = load_episodes([root], held_pre, progress=False, defer_frames=True)
+    cache = tmp_path / "columns"
+    pre = TactilePreprocessor(jq_garment())
+    mapped = load_episodes([root], pre, progress=False, defer_frames=True, column_cache=cache)
+    assert len(list(cache.glob("*.npy"))) == 3 and not list(cache.glob("*.tmp*"))
+    np.testing.assert_array_equal(pre.region_scale, held_pre.region_scale)
+    for a, b in zip(held, mapped, strict=True):
+        for key in ("state", "action", "tactile"):
+            got = getattr(b, key)
+            assert _mapped(got), key  # a view of the mapped file
+            np.testing.assert_array_equal(got, getattr(a, key))
+        assert b.source == a.source
+
+    def no_reading(self, i, keys=None):
+        if any(not k.startswith("observation.images") for k in keys or ["all"]):
+            raise AssertionError(f"a column-cache hit read the data file for {keys}")
+        return original(self, i, keys)
+
+    original = LeRobotDataset.load_episode
+    monkeypatch.setattr(LeRobotDataset, "load_episode", no_reading)
+    again_pre = TactilePreprocessor(jq_garment())
+    again = load_episodes([root], again_pre, progress=False, defer_frames=True,
+                          column_cache=cache)
+    np.testing.assert_array_equal(again_pre.region_scale, pre.region_scale)
+    np.testing.assert_array_equal(again[2].tactile, held[2].tactile)
+    with pytest.raises(AssertionError, match="read the data file"):  # another deadband: a miss
+        load_episodes([root], TactilePreprocessor(jq_garment(), deadband=5.0), progress=False,
+                      defer_frames=True, column_cache=cache)
+    monkeypatch.setattr(LeRobotDataset, "load_episode", original)
+    data_file = next(root.glob("data/**/*.parquet"))
+    os.utime(data_file, ns=(data_file.stat().st_atime_ns, data_file.stat().st_mtime_ns + 10))
+    with caplog.at_level(logging.INFO, logger="univlat.data.lerobot_source"):
+        load_episodes([root], TactilePreprocessor(jq_garment()), progress=False,
+                      defer_frames=True, column_cache=cache)
+    assert "reused" not in caplog.text  # a touched data file: read again
+    assert len(list(cache.glob("*.npy"))) == 6
+
+
+def test_windows_over_mapped_columns_equal_windows_over_held_ones(recorded, tmp_path):
+    from univlat.data.normalize import Normalizer
+    from univlat.data.windows import WindowDataset
+
+    root, _ = recorded
+    held = load_episodes([root], TactilePreprocessor(jq_garment()), progress=False,
+                         defer_frames=True)
+    mapped = load_episodes([root], TactilePreprocessor(jq_garment()), progress=False,
+                           defer_frames=True, column_cache=tmp_path)
+    norm = Normalizer.fit(held)
+    assert Normalizer.fit(mapped).stats == norm.stats
+    a, b = (WindowDataset(e, normalizer=norm) for e in (held, mapped))
+    assert len(a) == len(b) == 360 and b.anchor(359) == (2, 119) and b.anchor(120) == (1, 0)
+    with pytest.raises(IndexError, match="360 windows"):
+        b.anchor(360)
+    for i in (0, 119, 120, 245, 359):
+        x, y = a[i], b[i]
+        for key in ("state", "tactile", "action", "tactile_future", "state_future"):
+            assert torch.equal(x[key], y[key]), (i, key)

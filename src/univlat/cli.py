@@ -30,9 +30,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     from univlat.config import backbone_kind_for, make_config
     from univlat.data.normalize import Normalizer
     from univlat.data.synthetic import make_backtap_episodes
-    from univlat.data.windows import WindowDataset
     from univlat.model.backbone import build_backbone
     from univlat.model.visual_cache import cache_visual_features
+    from univlat.train.inputs import training_windows
 
     if args.data != ["synthetic"]:
         from univlat.data.hub import resolve_dataset
@@ -73,9 +73,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         episodes, normalizer = lerobot_training_inputs(
             args.data, cfg, layout, encoder, deadband=args.deadband, cache_dir=cache,
             progress=not args.quiet)
-    dataset = WindowDataset(episodes, history=cfg.tactile.history, horizon=cfg.prediction.horizon,
-                            chunk=cfg.head.action_horizon, normalizer=normalizer,
-                            state_dropout_prob=cfg.head.state_dropout_prob)
+    dataset = training_windows(cfg, episodes, normalizer, args.segment_frames,
+                               args.resident_segments)
     return _run_training(args, cfg, dataset, normalizer, model)
 
 
@@ -112,7 +111,9 @@ def _train_on_base(args: argparse.Namespace, overrides: dict) -> int:
     cache = False if args.no_visual_cache else (Path(args.cache_dir) if args.cache_dir else True)
     run = prepare_base_run(args.base, args.variant, args.data, load_layout(args.layout),
                            overrides=overrides, embodiment=args.embodiment,
-                           deadband=args.deadband, cache_dir=cache, progress=not args.quiet)
+                           deadband=args.deadband, cache_dir=cache, progress=not args.quiet,
+                           segment_frames=args.segment_frames,
+                           resident_segments=args.resident_segments)
     return _run_training(args, run.model.cfg, run.dataset, run.normalizer, run.model)
 
 
@@ -272,10 +273,19 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--deadband", type=float, default=2.0,
                    help="counts below this, after baseline removal, are set to 0")
     t.add_argument("--cache-dir", default=None,
-                   help="frozen-encoder feature cache (default: $UNIVLAT_CACHE or "
-                        "~/.cache/univlat)")
+                   help="on-disk caches: frozen-encoder features, and the episodes' state, "
+                        "actions and skin features memory-mapped in columns/ (default: "
+                        "$UNIVLAT_CACHE or ~/.cache/univlat)")
     t.add_argument("--no-visual-cache", action="store_true",
-                   help="encode frames again instead of reusing cached features")
+                   help="no on-disk caches: encode frames again and hold the episodes' "
+                        "columns in memory")
+    t.add_argument("--segment-frames", type=bounded_int(1), default=None,
+                   help="streamed video (an encoder trained on pixels): frames per segment "
+                        "decoded at once (default 50)")
+    t.add_argument("--resident-segments", type=bounded_int(1), default=None,
+                   help="streamed video: decoded segments each data-loader worker holds, "
+                        "default 16 (its memory: segments x (frames + horizon) x views x H x W "
+                        "x 3 bytes; 640x480 stereo: 16 x 54 x 2 x 0.9 MB = 1.6 GB)")
     t.add_argument("--episodes", type=bounded_int(1), default=24, help="synthetic episodes")
     t.add_argument("--frames", type=bounded_int(8), default=250,
                    help="frames per synthetic episode")

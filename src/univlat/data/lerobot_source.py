@@ -11,6 +11,7 @@ GR00T checkpoint's modality config), the keys ending in those names, in that ord
 from __future__ import annotations
 
 import functools
+import json
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -20,10 +21,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from univlat.data.checks import UnwiredTally, episode_problems
+from univlat.data.column_cache import ColumnCache, scale_text
 from univlat.data.episodes import Episode
 from univlat.data.lerobot import DatasetError, LeRobotDataset
 from univlat.tactile.layout import SkinLayout
-from univlat.tactile.preprocess import TactilePreprocessor, estimate_baseline
+from univlat.tactile.preprocess import RegionScaleFit, TactilePreprocessor, estimate_baseline
 
 log = logging.getLogger(__name__)
 
@@ -131,15 +133,89 @@ class EpisodeFrames:
         return np.stack([views[k] for k in self.keys], axis=1)
 
 
+def _source(ds: LeRobotDataset, i: int) -> str:
+    """Dataset, episode and data-file stamp: what on-disk caches key an episode by."""
+    info = ds.episodes[i]
+    stamp = ds.data_file(info).stat()
+    return f"{ds.root.resolve()}#{info.index}@{stamp.st_size}:{stamp.st_mtime_ns}"
+
+
+def _width(ds: LeRobotDataset, key: str) -> int:
+    return int(np.prod(ds.feature(key).get("shape", [1])))
+
+
+def _settings(preprocessor: TactilePreprocessor, keys: DatasetKeys, fit: bool) -> str:
+    """Everything besides the data that decides an episode's columns."""
+    return json.dumps({"keys": [keys.state, keys.action, keys.tactile_prefix,
+                                keys.baseline_frames],
+                       "layout": preprocessor.layout.to_dict(), "deadband": preprocessor.deadband,
+                       "baseline": {k: np.asarray(v).tolist()
+                                    for k, v in sorted(preprocessor.baseline.items())},
+                       "scale": "fit" if fit else scale_text(preprocessor.region_scale)},
+                      sort_keys=True)
+
+
+def _read_columns(datasets: list[LeRobotDataset], preprocessor: TactilePreprocessor,
+                  keys: DatasetKeys, cache: ColumnCache, fit: bool,
+                  progress: bool) -> tuple[list[np.ndarray], list[str]]:
+    """Every episode's [state | action | tactile] rows, one episode held at a time: read,
+    checked, skin preprocessed unscaled (the region scale fitted on the way), then scaled in
+    place once the scale is known. Returns the rows and the warnings said."""
+    layout = preprocessor.layout
+    fitter = RegionScaleFit(len(layout.regions)) if fit else None
+    filled, warnings = [], []
+    total = sum(len(ds.episodes) for ds in datasets)
+    bar = tqdm(total=total, desc="reading episodes", unit="ep", disable=not progress)
+    for ds in datasets:
+        want = [keys.state, keys.action, *[keys.tactile(d) for d in layout.device_names]]
+        unwired = UnwiredTally(layout, preprocessor.deadband, keys.baseline_frames)
+        for i in range(len(ds.episodes)):
+            arrays = ds.load_episode(i, want)
+            problems = episode_problems(ds, ds.episodes[i], arrays, action_key=keys.action)
+            if problems:
+                more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+                raise DatasetError("; ".join(problems[:3]) + more + "; `univlat data "
+                                   "validate` lists every problem")
+            skin = {d: arrays[keys.tactile(d)] for d in layout.device_names}
+            unwired.add(skin)
+            base = preprocessor.baseline or {
+                d: estimate_baseline(raw, keys.baseline_frames) for d, raw in skin.items()}
+            parts = preprocessor.unscaled_features(skin, base)
+            if fitter is not None:
+                fitter.add(parts)
+            state, action = arrays[keys.state], arrays[keys.action]
+            T, ds_, da = len(state), state.shape[1], action.shape[1]
+            rows = cache.sink(_source(ds, i), (T, ds_ + da + preprocessor.feature_dim))
+            rows[:, :ds_], rows[:, ds_:ds_ + da] = state, action
+            rows[:, ds_ + da:] = np.concatenate(parts, axis=-1)
+            filled.append((_source(ds, i), ds_ + da, rows))
+            bar.update(1)
+        warnings += unwired.warnings(str(ds.root))
+    bar.close()
+    if fitter is not None:
+        preprocessor.region_scale = fitter.result()
+    scale = preprocessor.region_scale
+    per_feature = None if scale is None else np.repeat(scale, layout.feature_dims)  # (F,)
+    out = []
+    for source, first, rows in filled:
+        if per_feature is not None:
+            rows[:, first:] /= per_feature
+        out.append(cache.commit(source, rows, scale))
+    return out, warnings
+
+
 def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor,
                   keys: DatasetKeys | None = None, fit_region_scale: bool = True,
-                  progress: bool = True, defer_frames: bool = False) -> list[Episode]:
+                  progress: bool = True, defer_frames: bool = False,
+                  column_cache: str | Path | None = None) -> list[Episode]:
     """Read every episode of every dataset; tactile features via `preprocessor`.
 
     With `fit_region_scale`, the per-region normalisation is fitted on these episodes first
     (the preprocessor then carries it, to be saved with the checkpoint). With `defer_frames`
     no video is decoded here: each episode gets an `EpisodeFrames` handle instead, so memory
-    holds the state, actions and skin, not the frames.
+    holds no frames. With a `column_cache` folder the state, actions and skin features are
+    written there and memory-mapped (`univlat.data.column_cache`), so memory holds none of
+    them either, and a later read of the same data with the same settings reuses them.
     """
     keys = keys or DatasetKeys()
     layout = preprocessor.layout
@@ -148,52 +224,39 @@ def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor
         problems = check_dataset(ds, layout, keys)
         if problems:
             raise DatasetError("; ".join(problems))
-    raw_eps: list[tuple[LeRobotDataset, int, dict]] = []
-    total = sum(len(ds.episodes) for ds in datasets)
-    bar = tqdm(total=total, desc="reading episodes", unit="ep", disable=not progress)
-    for ds in datasets:
-        want = [keys.state, keys.action, *[keys.tactile(d) for d in layout.device_names],
-                *([] if defer_frames else camera_keys(ds, keys))]
-        unwired = UnwiredTally(layout, preprocessor.deadband, keys.baseline_frames)
-        for i in range(len(ds.episodes)):
-            arrays = ds.load_episode(i, want)
-            problems = episode_problems(ds, ds.episodes[i], arrays, action_key=keys.action)
-            problems += _view_size_problems(
-                ds, i, {k: arrays[k] for k in camera_keys(ds, keys) if k in arrays})
-            if problems:
-                more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
-                raise DatasetError("; ".join(problems[:3]) + more + "; `univlat data "
-                                   "validate` lists every problem")
-            unwired.add({d: arrays[keys.tactile(d)] for d in layout.device_names})
-            raw_eps.append((ds, i, arrays))
-            bar.update(1)
-        for warning in unwired.warnings(str(ds.root)):
-            log.warning(warning)
-    bar.close()
-    baselines = []
-    for _, _, arrays in raw_eps:
-        if preprocessor.baseline:
-            baselines.append(preprocessor.baseline)
+    items = [(ds, i) for ds in datasets for i in range(len(ds.episodes))]
+    sources = [_source(ds, i) for ds, i in items]
+    cache = ColumnCache(column_cache, _settings(preprocessor, keys, fit_region_scale))
+    rows, meta = None, cache.read_meta(sources)
+    if meta is not None:
+        scale = None if meta["region_scale"] is None else np.asarray(meta["region_scale"],
+                                                                     np.float32)
+        rows = [cache.read(src, scale, ds.episodes[i].length)
+                for (ds, i), src in zip(items, sources, strict=True)]
+        if all(r is not None for r in rows):
+            preprocessor.region_scale = scale
+            warnings = meta["warnings"]
+            log.info("column cache %s: all %d episodes reused", cache.root, len(rows))
         else:
-            baselines.append({d: estimate_baseline(arrays[keys.tactile(d)], keys.baseline_frames)
-                              for d in layout.device_names})
-    frames = [{d: a[keys.tactile(d)] for d in layout.device_names} for _, _, a in raw_eps]
-    if fit_region_scale:
-        preprocessor.fit_region_scale(frames, baselines=baselines)
+            rows = None
+    if rows is None:
+        rows, warnings = _read_columns(datasets, preprocessor, keys, cache, fit_region_scale,
+                                       progress)
+        cache.write_meta(sources, preprocessor.region_scale, warnings)
+    for warning in warnings:
+        log.warning(warning)
     episodes = []
-    for (ds, i, arrays), base, tact in zip(raw_eps, baselines, frames, strict=True):
-        cams = camera_keys(ds, keys)
-        views = None if defer_frames else np.stack([arrays[k] for k in cams], axis=1)
+    for (ds, i), source, arr in zip(items, sources, rows, strict=True):
+        cams = tuple(camera_keys(ds, keys))
+        frames = EpisodeFrames(str(ds.root), i, cams)
+        ds_, da = _width(ds, keys.state), _width(ds, keys.action)
         info = ds.episodes[i]
-        stamp = ds.data_file(info).stat()
         episodes.append(Episode(
             instruction=info.tasks[0] if info.tasks else "",
-            state=arrays[keys.state].astype(np.float32),
-            action=arrays[keys.action].astype(np.float32),
-            tactile=preprocessor(tact, base).astype(np.float32), images=views,  # (T, V, H, W, 3)
-            task=info.tasks[0] if info.tasks else ds.root.name,
-            source=f"{ds.root.resolve()}#{info.index}@{stamp.st_size}:{stamp.st_mtime_ns}",
-            frame_source=EpisodeFrames(str(ds.root), i, tuple(cams)) if defer_frames else None))
+            state=arr[:, :ds_], action=arr[:, ds_:ds_ + da], tactile=arr[:, ds_ + da:],
+            images=None if defer_frames else frames(),  # (T, V, H, W, 3)
+            task=info.tasks[0] if info.tasks else ds.root.name, source=source,
+            frame_source=frames if defer_frames else None))
     log.info("%d episodes, %d frames from %d dataset(s)", len(episodes),
              sum(len(e) for e in episodes), len(datasets))
     return episodes

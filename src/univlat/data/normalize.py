@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from univlat.data.episodes import Episode
+from univlat.streaming_stats import RunningStats
 
 # quantile: GR00T's q01/q99 + clip; quantile_unclipped: pi0.5's (LeRobot's QUANTILES), no clip
 MODES = ("min_max", "mean_std", "identity", "quantile", "quantile_unclipped")
@@ -47,8 +48,15 @@ class Normalizer:
 
     @classmethod
     def fit(cls, episodes: Sequence[Episode], modes: dict[str, str] | None = None) -> Normalizer:
-        stats = {key: compute_stats(np.concatenate([getattr(e, key) for e in episodes]))
-                 for key in ("state", "action", "tactile")}
+        """Statistics over every frame, read one episode at a time (memory-mapped episodes
+        stay on disk): min/max/mean/std exact, q01/q99 to 1/2048 of each channel's range
+        (`univlat.streaming_stats`)."""
+        stats = {}
+        for key in ("state", "action", "tactile"):
+            running = RunningStats()
+            for e in episodes:
+                running.add(getattr(e, key))
+            stats[key] = running.result()
         return cls(stats, modes)
 
     def _affine(self, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

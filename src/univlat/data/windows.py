@@ -60,8 +60,9 @@ class WindowDataset(Dataset):
         self.image_transform = image_transform  # applied to raw views (random crop in training)
         self.state_dropout_prob = state_dropout_prob
         lengths = np.array([len(e) for e in self.episodes])
-        self._ep = np.repeat(np.arange(len(self.episodes)), lengths)
-        self._t = np.concatenate([np.arange(n) for n in lengths])
+        # window i of episode e anchors at frame i - starts[e]: (E + 1,) offsets, not a
+        # per-frame table (that would be 16 bytes per frame of the dataset)
+        self._starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         self.plan = (SegmentPlan(tuple(int(n) for n in lengths), segment_frames)
                      if streamable(self.episodes) else None)
         self.segments = SegmentCache(resident_segments)
@@ -82,10 +83,13 @@ class WindowDataset(Dataset):
             ep.frame_source, key, self.plan.length, self.horizon, len(ep))), key[1]
 
     def __len__(self) -> int:
-        return len(self._ep)
+        return int(self._starts[-1])
 
     def anchor(self, index: int) -> tuple[int, int]:
-        return int(self._ep[index]), int(self._t[index])
+        if not 0 <= index < len(self):
+            raise IndexError(f"window {index}: the dataset has {len(self)} windows")
+        ep = int(np.searchsorted(self._starts, index, side="right")) - 1
+        return ep, int(index - self._starts[ep])
 
     def __getitem__(self, index: int) -> dict:
         ep_i, t = self.anchor(index)

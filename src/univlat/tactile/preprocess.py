@@ -18,6 +18,7 @@ from typing import Union
 import numpy as np
 import torch
 
+from univlat.streaming_stats import StreamingQuantiles
 from univlat.tactile.layout import SkinLayout
 
 Array = Union[np.ndarray, torch.Tensor]  # noqa: UP007 - readable in signatures
@@ -125,17 +126,10 @@ class TactilePreprocessor:
                          baselines: list[dict[str, np.ndarray]] | None = None) -> np.ndarray:
         """Per-region normalisation from a dataset: the `quantile` of a region's non-zero
         features (a region that never saw contact keeps scale 1, not a division by ~0)."""
-        per_region: list[list[np.ndarray]] = [[] for _ in self.layout.regions]
+        fit = RegionScaleFit(len(self.layout.regions), quantile)
         for i, frames in enumerate(episodes):
-            base = baselines[i] if baselines else None
-            for r, f in enumerate(self.unscaled_features(frames, base)):
-                per_region[r].append(np.asarray(f).ravel())
-        scale = []
-        for values in per_region:
-            v = np.concatenate(values) if values else np.zeros(0)
-            v = v[v > 0]
-            scale.append(float(np.quantile(v, quantile)) if v.size else 1.0)
-        self.region_scale = np.where(np.asarray(scale) < _EPS, 1.0, scale).astype(np.float32)
+            fit.add(self.unscaled_features(frames, baselines[i] if baselines else None))
+        self.region_scale = fit.result()
         return self.region_scale
 
     def to_dict(self) -> dict:
@@ -149,6 +143,29 @@ class TactilePreprocessor:
         return cls(SkinLayout.from_dict(data["layout"]), float(data["deadband"]),
                    {k: np.asarray(v, np.float32) for k, v in data.get("baseline", {}).items()},
                    None if scale is None else np.asarray(scale, np.float32))
+
+
+class RegionScaleFit:
+    """`fit_region_scale` over episodes given one at a time: a histogram per region of its
+    non-zero features (`StreamingQuantiles`, 65536 bins: the scale to within 1/16384 of the
+    region's largest feature), so a dataset's skin is never held whole."""
+
+    def __init__(self, regions: int, quantile: float = 0.99, bins: int = 65536) -> None:
+        self.quantile = quantile
+        self._per_region = [StreamingQuantiles(1, bins) for _ in range(regions)]
+
+    def add(self, parts: list[np.ndarray]) -> None:
+        """One episode's `unscaled_features`, a (..., D_r) array per region."""
+        for hist, part in zip(self._per_region, parts, strict=True):
+            values = np.asarray(part).ravel()
+            values = values[values > 0]
+            if values.size:
+                hist.add(values[:, None])
+
+    def result(self) -> np.ndarray:
+        scale = [float(h.quantile(self.quantile)[0]) if h.count else 1.0
+                 for h in self._per_region]
+        return np.where(np.asarray(scale) < _EPS, 1.0, scale).astype(np.float32)
 
 
 def load_calibration(path: str | Path, layout: SkinLayout) -> dict[str, np.ndarray]:

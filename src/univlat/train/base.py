@@ -22,7 +22,7 @@ from univlat.data.lerobot_source import DatasetKeys, camera_keys, check_dataset
 from univlat.data.normalize import Normalizer
 from univlat.data.windows import WindowDataset
 from univlat.tactile.layout import SkinLayout
-from univlat.train.inputs import layout_overrides, lerobot_training_inputs
+from univlat.train.inputs import layout_overrides, lerobot_training_inputs, training_windows
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +88,8 @@ def prepare_base_run(base: str | Path, variant: str, data: Sequence[str | Path],
                      layout: SkinLayout, overrides: dict[str, Any] | None = None,
                      embodiment: str = "new_embodiment", deadband: float = 2.0,
                      cache_dir: Path | bool | None = True, progress: bool = True,
-                     device: str | None = None) -> BaseRun:
+                     device: str | None = None, segment_frames: int | None = None,
+                     resident_segments: int | None = None) -> BaseRun:
     """Load `base` as `variant` with the G1 interface and read `data` through its backbone.
 
     `overrides`: dotted config fields on top of the checkpoint's own (the recipe: optim.*);
@@ -118,7 +119,5 @@ def prepare_base_run(base: str | Path, variant: str, data: Sequence[str | Path],
     episodes, normalizer = lerobot_training_inputs(data, cfg, layout, model.backbone,
                                                    deadband=deadband, cache_dir=cache_dir,
                                                    progress=progress, keys=keys)
-    dataset = WindowDataset(episodes, history=cfg.tactile.history, horizon=cfg.prediction.horizon,
-                            chunk=cfg.head.action_horizon, normalizer=normalizer,
-                            state_dropout_prob=cfg.head.state_dropout_prob)
+    dataset = training_windows(cfg, episodes, normalizer, segment_frames, resident_segments)
     return BaseRun(kind, model, dataset, normalizer, views)
