@@ -13,13 +13,15 @@ through a DataLoader:
 
 - `held`: every episode's frames decoded first and held (the old path), shuffled windows;
 - `streamed`: no frame held; data-loader workers decode 50-frame segments, batches planned by
-  `SegmentBatchSampler` (16 resident segments per worker).
+  `SegmentBatchSampler` (16 resident segments per worker); state, actions and skin features
+  memory-mapped from the column cache (written in `prepare`, into a fresh folder).
 
 - `LeRobot`: LeRobot 0.6.1's `LeRobotDataset` with `delta_timestamps` for the same windows,
   when a LeRobot environment is there (`LEROBOT_PYTHON`, default
   ~/.cache/lerobot-ref-venv/bin/python; `../shared/tools/lerobot-reference-venv` builds it).
 
-Peak RSS is the main process's plus its largest worker's. A last line trains the tiny
+Peak RSS is the main process's plus its largest worker's (pages of mapped files it touched
+included: the kernel can drop those, so the anonymous part is what the loader holds). A last line trains the tiny
 from-scratch policy for 100 steps on streamed frames with 2 workers and reports the share of a
 step spent waiting for data (`time/data_s` / `time/step_s`, as the trainer logs them).
 """
@@ -84,7 +86,10 @@ def _inputs(root: str, pixels: int, defer: bool):
                                                      "optim.steps": BATCHES},
                       **layout_overrides(layout))
     encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
-    episodes, norm = lerobot_training_inputs([root], cfg, layout, encoder, cache_dir=False,
+    # streamed: the state, actions and skin memory-mapped from a fresh column cache (written
+    # here, inside `prepare`); held: in memory, the old path
+    cache = Path(root).parent / f"cache-{os.getpid()}" if defer else False  # removed with root
+    episodes, norm = lerobot_training_inputs([root], cfg, layout, encoder, cache_dir=cache,
                                              progress=False, defer_frames=defer)
     return cfg, episodes, norm
 

@@ -60,14 +60,31 @@ class ColumnCache:
         return np.lib.format.open_memmap(self._tmp(path), mode="w+", dtype=np.float32,
                                          shape=shape)
 
-    def commit(self, source: str, rows: np.ndarray, scale: np.ndarray | None) -> np.ndarray:
-        """The filled rows under their final key, read back memory-mapped (or as they are)."""
+    def park(self, source: str, rows: np.ndarray) -> np.ndarray | Path:
+        """Filled rows set aside until the scale is known: a file is flushed and unmapped
+        (its pages leave this process), memory is kept as it is."""
         path = self.path(source, None)
         if path is None:
             return rows
         rows.flush()
+        del rows
+        return self._tmp(path)
+
+    def commit(self, source: str, parked: np.ndarray | Path, first: int,
+               per_feature: np.ndarray | None, scale: np.ndarray | None) -> np.ndarray:
+        """Columns `first:` divided by `per_feature`, stored under the final key and read
+        back memory-mapped (untouched pages cost no memory), or the rows as they are."""
+        if not isinstance(parked, Path):
+            if per_feature is not None:
+                parked[:, first:] /= per_feature
+            return parked
+        if per_feature is not None:
+            rows = np.lib.format.open_memmap(parked, mode="r+")
+            rows[:, first:] /= per_feature
+            rows.flush()
+            del rows
         final = self.path(source, scale)
-        os.replace(self._tmp(path), final)
+        os.replace(parked, final)
         return np.asarray(np.load(final, mmap_mode="r"))
 
     # -- what a read of a set of episodes found: the region scale, the warnings --------------

@@ -188,7 +188,8 @@ def _read_columns(datasets: list[LeRobotDataset], preprocessor: TactilePreproces
             rows = cache.sink(_source(ds, i), (T, ds_ + da + preprocessor.feature_dim))
             rows[:, :ds_], rows[:, ds_:ds_ + da] = state, action
             rows[:, ds_ + da:] = np.concatenate(parts, axis=-1)
-            filled.append((_source(ds, i), ds_ + da, rows))
+            filled.append((_source(ds, i), ds_ + da, cache.park(_source(ds, i), rows)))
+            del rows
             bar.update(1)
         warnings += unwired.warnings(str(ds.root))
     bar.close()
@@ -196,11 +197,8 @@ def _read_columns(datasets: list[LeRobotDataset], preprocessor: TactilePreproces
         preprocessor.region_scale = fitter.result()
     scale = preprocessor.region_scale
     per_feature = None if scale is None else np.repeat(scale, layout.feature_dims)  # (F,)
-    out = []
-    for source, first, rows in filled:
-        if per_feature is not None:
-            rows[:, first:] /= per_feature
-        out.append(cache.commit(source, rows, scale))
+    out = [cache.commit(source, parked, first, per_feature, scale)
+           for source, first, parked in filled]
     return out, warnings
 
 

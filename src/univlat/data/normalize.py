@@ -45,6 +45,8 @@ class Normalizer:
                                f"have {sorted(stats)}")
         self._arrays = {k: {s: np.asarray(v, dtype=np.float64) for s, v in st.items()}
                         for k, st in stats.items()}
+        # every window normalises five arrays: the affine maps are worked out once per key
+        self._affines = {k: self._compute_affine(k) for k in set(self.modes) | set(stats)}
 
     @classmethod
     def fit(cls, episodes: Sequence[Episode], modes: dict[str, str] | None = None) -> Normalizer:
@@ -61,6 +63,9 @@ class Normalizer:
 
     def _affine(self, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(offset, scale, constant-channel mask) with y = (x - offset) / scale."""
+        return self._affines[key] if key in self._affines else self._compute_affine(key)
+
+    def _compute_affine(self, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         mode = self.modes.get(key, "identity")
         if mode == "identity":
             return None

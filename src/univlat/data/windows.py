@@ -98,7 +98,8 @@ class WindowDataset(Dataset):
         hist = np.arange(t - self.history + 1, t + 1)
         fut = np.arange(t + 1, t + 1 + self.horizon)
         act = np.arange(t, t + self.chunk)
-        hist_c, fut_c, act_c = (np.clip(i, 0, T - 1) for i in (hist, fut, act))
+        # history runs off the start only, futures and chunk off the end only
+        hist_c, fut_c, act_c = np.maximum(hist, 0), np.minimum(fut, T - 1), np.minimum(act, T - 1)
         norm = self.normalizer.normalize if self.normalizer else (lambda _k, x: x)
         sample = {
             "window": torch.tensor(index),  # where a sample came from, for error messages
