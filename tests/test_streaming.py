@@ -184,7 +184,9 @@ def test_training_streams_frames_through_workers_in_the_planned_order(recorded, 
 def test_two_processes_stream_disjoint_windows_in_the_planned_order(recorded, tmp_path,
                                                                    request):
     """`univlat train` on 2 processes x 2 data-loader workers of streamed frames: no window
-    is read twice across the ranks, and each rank reads its planned batches."""
+    is read twice across the ranks, and each rank reads its planned batches (for the segment
+    size and residency given on the command line). Both ranks write the column cache at once:
+    one file per episode lands, none half-written."""
     import json
     import os
 
@@ -195,8 +197,8 @@ def test_two_processes_stream_disjoint_windows_in_the_planned_order(recorded, tm
            "--master_port", "29519", "-m", "univlat.cli", "train", "--data", str(recorded),
            "--variant", "diffusion_policy", "--preset", "tiny", "--steps", "8",
            "--batch-size", "4", "--workers", "2", "--log-windows", "--quiet",
-           "--no-tensorboard", "--no-visual-cache", "--set", "backbone.image_size=32",
-           "--out", str(out)]
+           "--no-tensorboard", "--cache-dir", str(tmp_path / "cache"), "--segment-frames", "10",
+           "--resident-segments", "4", "--set", "backbone.image_size=32", "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -204,7 +206,9 @@ def test_two_processes_stream_disjoint_windows_in_the_planned_order(recorded, tm
               (out / f"windows_rank{r}.jsonl").read_text().splitlines()] for r in (0, 1)]
     seen = [w for rank in ranks for batch in rank for w in batch]
     assert len(seen) == 2 * 8 * 2 and len(set(seen)) == len(seen)  # 270 windows: no wrap
-    plan = SegmentPlan((90, 90, 90))
+    plan = SegmentPlan((90, 90, 90), 10)  # 7 segments a stream: residency 4 shows
     for r in (0, 1):
-        sampler = SegmentBatchSampler(plan, 2, world=2, rank=r, seed=42, workers=2)
+        sampler = SegmentBatchSampler(plan, 2, world=2, rank=r, seed=42, workers=2, resident=4)
         assert ranks[r] == [sampler.batch(g) for g in range(8)]
+    columns = tmp_path / "cache" / "columns"
+    assert len(list(columns.glob("*.npy"))) == 3 and not list(columns.glob("*.tmp*"))
