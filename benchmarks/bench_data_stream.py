@@ -21,9 +21,9 @@ through a DataLoader:
   ~/.cache/lerobot-ref-venv/bin/python; `../shared/tools/lerobot-reference-venv` builds it).
 
 Peak RSS is the main process's plus its largest worker's (pages of mapped files it touched
-included: the kernel can drop those, so the anonymous part is what the loader holds). A last line trains the tiny
-from-scratch policy for 100 steps on streamed frames with 2 workers and reports the share of a
-step spent waiting for data (`time/data_s` / `time/step_s`, as the trainer logs them).
+included, which the kernel can drop). A last line trains the tiny from-scratch policy for 100
+steps on streamed frames with 2 workers and reports the share of a step spent waiting for data
+(`time/data_s` / `time/step_s`, as the trainer logs them).
 """
 
 from __future__ import annotations

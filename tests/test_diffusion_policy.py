@@ -215,7 +215,9 @@ def test_lerobot_training_keeps_uint8_frames_and_the_checkpoint_serves(tmp_path)
     encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
     episodes, normalizer = lerobot_training_inputs([root], cfg, layout, encoder,
                                                    cache_dir=tmp_path / "cache", progress=False)
-    assert not (tmp_path / "cache").exists()  # nothing to cache for a trainable encoder
+    # no features to cache for a trainable encoder: only the episodes' columns are on disk
+    assert not list((tmp_path / "cache").glob("*.npy"))
+    assert len(list((tmp_path / "cache" / "columns").glob("*.npy"))) == 2
     ep = episodes[0]
     assert ep.image_features is None and ep.images is None  # streamed, not held
     frames = ep.frames()  # in the deployment view transform
