@@ -1,5 +1,7 @@
 """A CPU-friendly simulated G1 with whole-body skin: the paper's five tasks, scripted experts,
-closed-loop evaluation. Needs the `sim` extra (MuJoCo).
+closed-loop evaluation. Needs the `sim` extra (MuJoCo). With gymnasium installed (the `gym`
+extra), importing this package registers the tasks as `univlat/<Task>-v0` environments
+(`univlat.sim.gym_env`).
 
 MuJoCo picks its OpenGL backend when it is first imported; headless offscreen rendering needs
 EGL (or OSMesa), so EGL is the default here unless MUJOCO_GL is already set.
@@ -13,3 +15,12 @@ try:
     import mujoco  # noqa: F401
 except ImportError as err:  # pragma: no cover - depends on the install
     raise ImportError("univlat.sim needs MuJoCo: pip install 'univlat[sim]'") from err
+
+try:
+    import gymnasium  # noqa: F401
+except ImportError:  # pragma: no cover - the gym extra is optional
+    pass
+else:
+    from univlat.sim.gym_env import register_envs
+
+    register_envs()
