@@ -7,7 +7,9 @@ import pytest
 
 from univlat.eval.drift import drift_report, leave_time, nearest_distance
 from univlat.sim.decoder import COMMAND_DIM, encode_command, token_to_command
+from univlat.sim.env import SimSettings
 from univlat.sim.rollout import DartExpertController
+from univlat.tactile.layout import jq_garment
 
 
 def _fake_env(token: np.ndarray) -> SimpleNamespace:
@@ -89,18 +91,21 @@ def test_drift_report_flags_the_rollout_that_leaves():
 class _CountingEnv:
     """Just enough of G1SkinEnv for run_episode: five steps, a constant expert."""
 
-    max_steps, params = 5, {}
+    max_steps, params, seed = 5, {}, None
+    settings = SimSettings(camera=False, skin=False)
 
     def __init__(self, token):
-        self.task = SimpleNamespace(expert=lambda env: token, done=lambda env: False,
-                                    evaluate=lambda env: SimpleNamespace(success=True))
+        self.task = SimpleNamespace(
+            expert=lambda env: token, done=lambda env: False, name="counting", instruction="",
+            evaluate=lambda env: SimpleNamespace(success=True, stage_score=1.0, reason="ok"))
+        self.layout = jq_garment()
         self.step_index, self.skin_times, self.skin_frames = 0, [0.0], [{}]
 
     def _obs(self):
         return {"observation.state": np.full(46, self.step_index, np.float32)}
 
     def reset(self, seed):
-        self.step_index = 0
+        self.step_index, self.seed = 0, seed
         return self._obs()
 
     def step(self, action):

@@ -1,7 +1,6 @@
 """A CPU-friendly simulated G1 with whole-body skin: the paper's five tasks, scripted experts,
-closed-loop evaluation. Needs the `sim` extra (MuJoCo). With gymnasium installed (the `gym`
-extra), importing this package registers the tasks as `univlat/<Task>-v0` environments
-(`univlat.sim.gym_env`).
+closed-loop evaluation. Needs the `sim` extra (MuJoCo, gymnasium). Importing this package
+registers the tasks as `univlat/<Task>-v0` Gymnasium environments (`univlat.sim.gym_env`).
 
 MuJoCo picks its OpenGL backend when it is first imported; headless offscreen rendering needs
 EGL (or OSMesa), so EGL is the default here unless MUJOCO_GL is already set.
@@ -18,7 +17,7 @@ except ImportError as err:  # pragma: no cover - depends on the install
 
 try:
     import gymnasium  # noqa: F401
-except ImportError:  # pragma: no cover - the gym extra is optional
+except ImportError:  # pragma: no cover - an install from before gymnasium joined the extra
     pass
 else:
     from univlat.sim.gym_env import register_envs

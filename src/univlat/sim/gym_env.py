@@ -1,6 +1,7 @@
 """The five simulated tasks as Gymnasium environments, in LeRobot's env conventions, so that
 `gym.make("univlat/BackTap-v0")` (and Sweeping, Basket, Hugging, Cleanup) drives the G1 with
-skin from any Gymnasium or LeRobot loop. Needs the `gym` extra (gymnasium).
+skin from any Gymnasium or LeRobot loop, and the loop `univlat sim eval` and `univlat sim
+record` run (`univlat.sim.rollout.run_episode`). gymnasium comes with the `sim` extra.
 
     action       Box(64,) float32 in [-1, 1): one SONIC motion token per 20 ms step (50 Hz)
     observation  {"pixels": {view: (H, W, 3) uint8}, both head cameras (10 Hz, held between),
@@ -29,11 +30,11 @@ try:
     from gymnasium import spaces
 except ImportError as err:  # pragma: no cover - depends on the install
     raise ImportError("univlat's Gymnasium environments need gymnasium: "
-                      "pip install 'univlat[gym]'") from err
+                      "pip install 'univlat[sim]'") from err
 
 from univlat.sim.decoder import TOKEN_HIGH, TOKEN_LOW
 from univlat.sim.env import CONTROL_HZ, VIEW_NAMES, G1SkinEnv, SimSettings
-from univlat.sim.tasks import make_task
+from univlat.sim.tasks import TaskResult, make_task
 
 #: Gymnasium id (without the `univlat/` namespace) -> univlat task name
 ENV_IDS = {"BackTap-v0": "backtap", "Sweeping-v0": "sweeping", "Basket-v0": "basket",
@@ -47,14 +48,17 @@ class G1TaskEnv(gym.Env):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
     def __init__(self, task: str = "backtap", render_mode: str | None = None,
-                 camera_size: tuple[int, int] = (64, 64), settings: SimSettings | None = None
-                 ) -> None:
+                 camera_size: tuple[int, int] = (64, 64), settings: SimSettings | None = None,
+                 sim: G1SkinEnv | None = None) -> None:
+        """`sim`: an existing simulator to drive (its task and settings), else one is built."""
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        settings = settings or SimSettings(camera_size=tuple(camera_size))
-        self.sim = G1SkinEnv(make_task(task), settings)
-        self.task_name = task
+        if sim is None:
+            sim = G1SkinEnv(make_task(task), settings or SimSettings(
+                camera_size=tuple(camera_size)))
+        self.sim, settings = sim, sim.settings
+        self.task_name = sim.task.name or task
         self.task_description = self.sim.task.instruction  # what LeRobot's evaluator reads
         H, W = settings.camera_size
         obs: dict[str, spaces.Space] = {"agent_pos": spaces.Box(
@@ -68,13 +72,20 @@ class G1TaskEnv(gym.Env):
         self.observation_space = spaces.Dict(obs)
         self.action_space = spaces.Box(TOKEN_LOW, TOKEN_HIGH, (TOKEN_DIM,), np.float32)
         self._last: dict[str, Any] = {}
+        self.result: TaskResult | None = None  # the finished episode's verdict
+
+    @property
+    def recording_observation(self) -> dict[str, Any]:
+        """The last observation in a G1 recording's keys (`observation.state`, ...): what
+        univlat's controllers and policies read."""
+        return self._last
 
     def reset(self, *, seed: int | None = None, options: dict | None = None
               ) -> tuple[dict[str, Any], dict[str, Any]]:
         super().reset(seed=seed)
         if seed is None:  # an episode still has a seed: drawn from the env's generator
             seed = int(self.np_random.integers(2**31 - 1))
-        self._last = self.sim.reset(int(seed))
+        self._last, self.result = self.sim.reset(int(seed)), None
         return self._observation(self._last), self._info(final=False)
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict]:
@@ -116,7 +127,7 @@ class G1TaskEnv(gym.Env):
         info: dict[str, Any] = {"is_success": False, "stage_score": 0.0,
                                 "task": self.task_description, "seed": self.sim.seed}
         if final:
-            result = self.sim.task.evaluate(self.sim)
+            self.result = result = self.sim.task.evaluate(self.sim)
             info.update(is_success=bool(result.success), stage_score=float(result.stage_score),
                         reason=result.reason)
         return info

@@ -151,8 +151,13 @@ def touched_devices(env: G1SkinEnv) -> list[str]:
 def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: bool = False,
                 snapshot_every: float = 0.0,
                 on_step: Callable[[int], None] | None = None) -> EpisodeRecord:
-    """Reset with `seed`, run until the task's timeout or `done`, evaluate."""
-    obs = env.reset(seed)
+    """Reset with `seed`, run until the task's timeout or `done`, evaluate: through the task's
+    Gymnasium environment (`univlat.sim.gym_env`), the one episode loop there is."""
+    from univlat.sim.gym_env import G1TaskEnv
+
+    episode = G1TaskEnv(sim=env)
+    episode.reset(seed=seed)
+    obs = episode.recording_observation
     controller.reset(env, seed)
     frames, snaps, notes, states, poses = [], [], [], [], []
     snap_steps = round(snapshot_every * 50) if snapshot_every else 0
@@ -166,12 +171,13 @@ def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: 
         if snap_steps and k % snap_steps == 0:
             snaps.append(env.render_overview())
             notes.append({"t": round(env.time, 2), "touched": touched_devices(env)})
-        obs = env.step(action)
+        _, _, terminated, truncated, _ = episode.step(action)
+        obs = episode.recording_observation
         if on_step is not None:
             on_step(k)
-        if env.task.done(env):
+        if terminated or truncated:
             break
-    result = env.task.evaluate(env)
+    result = episode.result
     return EpisodeRecord(seed, env.params, result, env.step_index, frames,
                          np.asarray(env.skin_times) if keep_frames else None,
                          env.skin_frames if keep_frames else None, snaps, notes,
