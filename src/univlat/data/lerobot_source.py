@@ -155,15 +155,16 @@ def _settings(preprocessor: TactilePreprocessor, keys: DatasetKeys, fit: bool) -
                       sort_keys=True)
 
 
-def _read_columns(datasets: list[LeRobotDataset], preprocessor: TactilePreprocessor,
-                  keys: DatasetKeys, cache: ColumnCache, fit: bool,
-                  progress: bool) -> tuple[list[np.ndarray], list[str]]:
+def _read_columns(datasets: list[LeRobotDataset], sources: list[str],
+                  preprocessor: TactilePreprocessor, keys: DatasetKeys, cache: ColumnCache,
+                  fit: bool, progress: bool) -> tuple[list[np.ndarray], list[str]]:
     """Every episode's [state | action | tactile] rows, one episode held at a time: read,
     checked, skin preprocessed unscaled (the region scale fitted on the way), then scaled in
-    place once the scale is known. Returns the rows and the warnings said."""
+    place once the scale is known. `sources`: every episode's, in the datasets' order.
+    Returns the rows and the warnings to say."""
     layout = preprocessor.layout
     fitter = RegionScaleFit(len(layout.regions)) if fit else None
-    filled, warnings = [], []
+    filled, warnings, todo = [], [], iter(sources)
     total = sum(len(ds.episodes) for ds in datasets)
     bar = tqdm(total=total, desc="reading episodes", unit="ep", disable=not progress)
     for ds in datasets:
@@ -185,10 +186,11 @@ def _read_columns(datasets: list[LeRobotDataset], preprocessor: TactilePreproces
                 fitter.add(parts)
             state, action = arrays[keys.state], arrays[keys.action]
             T, ds_, da = len(state), state.shape[1], action.shape[1]
-            rows = cache.sink(_source(ds, i), (T, ds_ + da + preprocessor.feature_dim))
+            source = next(todo)
+            rows = cache.sink(source, (T, ds_ + da + preprocessor.feature_dim))
             rows[:, :ds_], rows[:, ds_:ds_ + da] = state, action
             rows[:, ds_ + da:] = np.concatenate(parts, axis=-1)
-            filled.append((_source(ds, i), ds_ + da, cache.park(_source(ds, i), rows)))
+            filled.append((source, ds_ + da, cache.park(source, rows)))
             del rows
             bar.update(1)
         warnings += unwired.warnings(str(ds.root))
@@ -238,8 +240,8 @@ def load_episodes(roots: Sequence[str | Path], preprocessor: TactilePreprocessor
         else:
             rows = None
     if rows is None:
-        rows, warnings = _read_columns(datasets, preprocessor, keys, cache, fit_region_scale,
-                                       progress)
+        rows, warnings = _read_columns(datasets, sources, preprocessor, keys, cache,
+                                       fit_region_scale, progress)
         cache.write_meta(sources, preprocessor.region_scale, warnings)
     for warning in warnings:
         log.warning(warning)

@@ -63,7 +63,7 @@ class Normalizer:
 
     def _affine(self, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(offset, scale, constant-channel mask) with y = (x - offset) / scale."""
-        return self._affines[key] if key in self._affines else self._compute_affine(key)
+        return self._affines.get(key)  # a key with neither mode nor stats is identity
 
     def _compute_affine(self, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         mode = self.modes.get(key, "identity")
