@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 pytest.importorskip("transformers")
 
@@ -84,3 +85,17 @@ def test_a_directory_that_is_neither_is_refused(tmp_path, capsys):
     (tmp_path / "config.json").write_text(json.dumps({"model_type": "bert"}))
     assert main(["checkpoint", "inspect", str(tmp_path)]) != 0
     assert "neither a GR00T N1.7 checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["gr00t-n1.7", "pi05"])
+def test_make_tiny_writes_float32_checkpoints_with_the_tied_head(kind, tmp_path, capsys):
+    """fp32 makes no copy in the cast, so the tied LM head shared the embedding's storage and
+    safetensors refused the write; each tensor must be stored on its own."""
+    out = tmp_path / "tiny"
+    assert main(["checkpoint", "make-tiny", str(out), "--kind", kind, "--dtype", "float32"]) == 0
+    stored = {}
+    for f in sorted(out.glob("*.safetensors")):
+        stored.update(load_file(f))
+    assert all(t.dtype == torch.float32 for t in stored.values())
+    code, _ = _inspect(capsys, out, "--variant", "univlat")
+    assert code == 0

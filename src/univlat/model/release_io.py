@@ -199,11 +199,18 @@ def write_weights(out: Path, tensors: dict[str, torch.Tensor], shard_bytes: int 
         cur.append(n)
         size += b
     shards.append(cur)
-    weight_map, files = {}, []
+    weight_map, files, seen = {}, [], set()
     for i, part in enumerate(shards):
+        # tied tensors (an LM head sharing the embedding) are stored as two, as released
+        own = {}
+        for n in part:
+            t = tensors[n].contiguous()
+            ptr = t.untyped_storage().data_ptr()
+            own[n] = t.clone() if ptr in seen else t
+            seen.add(ptr)
         fname = (f"model-{i + 1:05d}-of-{len(shards):05d}.safetensors" if len(shards) > 1
                  else "model.safetensors")
-        save_file({n: tensors[n].contiguous() for n in part}, str(out / fname),
+        save_file(own, str(out / fname),
                   metadata={"format": "pt"})
         weight_map.update(dict.fromkeys(part, fname))
         files.append(out / fname)
