@@ -94,3 +94,27 @@ def test_two_processes_step_a_vector_of_envs():
         d.name: (2, d.channels) for d in jq_garment().devices}
     assert obs["tactile"]["torso"].any()  # the skin's baseline counts, sampled at 100 Hz
     envs.close()
+
+
+def test_rendering_the_overview_leaves_the_observations_alone():
+    """LeRobot's evaluator renders a video frame after every step. The overview has its own
+    size, and it used to rebuild the one renderer and discard the held 10 Hz camera frames,
+    so each step re-made two GL renderers and the policy saw 50 Hz frames."""
+    plain = gym.make("univlat/BackTap-v0")
+    filmed = gym.make("univlat/BackTap-v0", render_mode="rgb_array")
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.2, 0.2, (12, 64)).astype(np.float32)
+    obs_a, _ = plain.reset(seed=5)
+    obs_b, _ = filmed.reset(seed=5)
+    sim = filmed.unwrapped.sim
+    renderers = []
+    for a in actions:
+        obs_a = plain.step(a)[0]
+        obs_b = filmed.step(a)[0]
+        assert filmed.render().shape == (240, 320, 3)
+        renderers.append(id(sim._renderer_of(sim.settings.camera_size)))
+        for v in obs_a["pixels"]:
+            np.testing.assert_array_equal(obs_a["pixels"][v], obs_b["pixels"][v])
+    assert len(set(renderers)) == 1  # made once, not once per step
+    plain.close()
+    filmed.close()

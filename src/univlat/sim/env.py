@@ -47,7 +47,7 @@ class G1SkinEnv:
         self.layout = self.settings.layout or jq_garment()
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
-        self._renderer: mujoco.Renderer | None = None
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}  # one per image size
         self.params: dict[str, Any] = {}
 
     # ---------------------------------------------------------------- episode
@@ -65,9 +65,7 @@ class G1SkinEnv:
         self.skin = (SkinSensor(self.model, self.layout, meshes, self.settings.adc, seed=seed)
                      if self.settings.skin else None)
         self.decoder = MotionDecoder(self.model, self.handles, 1.0 / CONTROL_HZ)
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self.close()  # the renderers belong to the previous episode's model
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.qpos[self.handles.qpos] = self.decoder.q_nominal
@@ -158,23 +156,20 @@ class G1SkinEnv:
         cam.distance, cam.azimuth, cam.elevation = 1.9, self.task.overview_azimuth, -14.0
         renderer.update_scene(self.data, camera=cam)
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        img = renderer.render()
-        self._views = None  # the renderer may have been resized
-        return img
+        return renderer.render()
 
     def _renderer_of(self, size: tuple[int, int]) -> mujoco.Renderer:
-        """One offscreen renderer, re-made only when the requested size changes."""
-        h, w = size
-        if self._renderer is None or (self._renderer.height, self._renderer.width) != (h, w):
-            if self._renderer is not None:
-                self._renderer.close()
-            self._renderer = mujoco.Renderer(self.model, h, w)
-        return self._renderer
+        """An offscreen renderer per image size, kept for the episode: a video's overview
+        rendered after every step must not re-make the cameras' one."""
+        key = (int(size[0]), int(size[1]))
+        if key not in self._renderers:
+            self._renderers[key] = mujoco.Renderer(self.model, *key)
+        return self._renderers[key]
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers = {}
 
     # ---------------------------------------------------------------- helpers for tasks
     def base_pose(self) -> np.ndarray:
