@@ -37,7 +37,10 @@ def _take(x: Array, idx: np.ndarray) -> Array:
     return x[..., torch.as_tensor(idx, device=x.device)] if _is_torch(x) else x[..., idx]
 
 
-def _like(x: Array, v: np.ndarray) -> Array:
+def _like(x: Array, v: Array) -> Array:
+    if _is_torch(v):  # a per-sample baseline given as a tensor stays on its device
+        return v.to(x.device, x.dtype) if _is_torch(x) else v.cpu().numpy().astype(x.dtype)
+    v = np.asarray(v, dtype=np.float32)
     return torch.as_tensor(v, dtype=x.dtype, device=x.device) if _is_torch(x) else v.astype(x.dtype)
 
 
@@ -45,7 +48,7 @@ def correct(raw: Array, baseline: Array | np.ndarray | None, deadband: float) ->
     """max(raw - baseline, 0), then values below `deadband` counts set to 0 (sensor noise)."""
     x = _float(raw)
     if baseline is not None:
-        x = x - _like(x, np.asarray(baseline, dtype=np.float32))
+        x = x - _like(x, baseline)
     if _is_torch(x):
         x = torch.clamp(x, min=0.0)
         return torch.where(x < deadband, torch.zeros_like(x), x)

@@ -84,6 +84,35 @@ def check_base_datasets(paths: Sequence[str | Path], layout: SkinLayout, keys: D
     return next(iter(names))
 
 
+def load_base_policy(base: str | Path, variant: str, layout: SkinLayout,
+                     views: Sequence[str], overrides: dict[str, Any] | None = None,
+                     embodiment: str = "new_embodiment", state_dim: int = G1_STATE_DIM,
+                     action_dim: int = G1_ACTION_DIM, device: str | None = None) -> Any:
+    """`base` loaded as `variant` for `layout`'s skin, reading `views`, with the G1 interface
+    by default (46-dim state, 40 x 64 motion tokens); the new modules are seeded by
+    `optim.seed` (default 42). `overrides`: dotted config fields on top of the checkpoint's."""
+    kind = base_kind(base)
+    overrides = {k: v for k, v in (overrides or {}).items() if k != "backbone.kind"}
+    overrides.update(layout_overrides(layout))
+    torch.manual_seed(int(overrides.get("optim.seed", 42)))
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if kind == "pi05":
+        from univlat.model.pi05.checkpoint import load_pi05
+
+        model, report, _ = load_pi05(base, variant, overrides=overrides, state_dim=state_dim,
+                                     action_dim=action_dim, horizon=G1_HORIZON, device=device)
+        model.camera_views = tuple(views)  # what the saved checkpoint will ask the server for
+    else:
+        from univlat.model.gr00t.checkpoint import load_gr00t
+
+        model, report, _ = load_gr00t(base, variant, tag=embodiment, overrides=overrides,
+                                      state_dim=state_dim, action_dim=action_dim,
+                                      device=device)
+    log.info("base %s: %d tensors loaded, %d new (initialised here), %d ignored",
+             base, len(report.loaded), len(report.new), len(report.ignored))
+    return model
+
+
 def prepare_base_run(base: str | Path, variant: str, data: Sequence[str | Path],
                      layout: SkinLayout, overrides: dict[str, Any] | None = None,
                      embodiment: str = "new_embodiment", deadband: float = 2.0,
@@ -95,26 +124,9 @@ def prepare_base_run(base: str | Path, variant: str, data: Sequence[str | Path],
     `overrides`: dotted config fields on top of the checkpoint's own (the recipe: optim.*);
     the new modules' initialisation is seeded by `optim.seed` (default 42)."""
     kind = base_kind(base)
-    overrides = {k: v for k, v in (overrides or {}).items() if k != "backbone.kind"}
-    overrides.update(layout_overrides(layout))
     keys = DatasetKeys(views=base_views(base, kind, embodiment))
     views = check_base_datasets(data, layout, keys)
-    torch.manual_seed(int(overrides.get("optim.seed", 42)))
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    if kind == "pi05":
-        from univlat.model.pi05.checkpoint import load_pi05
-
-        model, report, _ = load_pi05(base, variant, overrides=overrides, state_dim=G1_STATE_DIM,
-                                     action_dim=G1_ACTION_DIM, horizon=G1_HORIZON, device=device)
-        model.camera_views = views  # what the saved checkpoint will ask the server for
-    else:
-        from univlat.model.gr00t.checkpoint import load_gr00t
-
-        model, report, _ = load_gr00t(base, variant, tag=embodiment, overrides=overrides,
-                                      state_dim=G1_STATE_DIM, action_dim=G1_ACTION_DIM,
-                                      device=device)
-    log.info("base %s: %d tensors loaded, %d new (initialised here), %d ignored",
-             base, len(report.loaded), len(report.new), len(report.ignored))
+    model = load_base_policy(base, variant, layout, views, overrides, embodiment, device=device)
     cfg = model.cfg
     episodes, normalizer = lerobot_training_inputs(data, cfg, layout, model.backbone,
                                                    deadband=deadband, cache_dir=cache_dir,
