@@ -396,12 +396,14 @@ def _with_sim(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     from univlat.cli_eval import add_eval_commands
     from univlat.cli_serve import add_serve_commands, add_sim_robot_command
     from univlat.cli_sim import add_sim_commands
+    from univlat.cli_viz import add_viz_command
 
     sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
     add_sim_robot_command(add_sim_commands(sub, VARIANTS))
     add_serve_commands(sub)
     add_eval_commands(sub, VARIANTS)
     add_checkpoint_commands(sub, VARIANTS)
+    add_viz_command(sub)
     return p
 
 
@@ -414,7 +416,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger(noisy).setLevel(logging.WARNING)
     try:
         return args.func(args)
-    except (ConfigError, KeyError, ValueError, OSError, TimeoutError) as err:
+    except (ConfigError, KeyError, ValueError, OSError, TimeoutError, ImportError) as err:
         print(f"univlat {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -8,6 +8,8 @@ import logging
 import os
 import threading
 
+from univlat.cli_viz import add_viz_options, live_viz_sink
+
 log = logging.getLogger("univlat")
 
 
@@ -78,6 +80,18 @@ def _bridge_thread(args: argparse.Namespace):
     return bridge, thread, stop, result
 
 
+def _deploy_viz(args: argparse.Namespace):
+    """The loop's rerun viewer factory (given the camera views), if --viz asked for one."""
+    sink = live_viz_sink(args)
+    if sink is None:
+        return None
+    from univlat.tactile.layout import load_layout
+    from univlat.viz.live import DeployViz
+
+    layout, name = load_layout(args.layout), f"deployment: {args.prompt or args.sim}"
+    return lambda views: DeployViz(layout, views, sink, name=name)
+
+
 def cmd_deploy(args: argparse.Namespace) -> int:
     _require_serve_extra()
     from univlat.config import ConfigError
@@ -104,7 +118,8 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         scheduler=SchedulerSettings(request_period_s=args.request_period,
                                     blend_steps=args.blend_steps,
                                     ensemble_decay=args.ensemble_decay, rtc=args.rtc),
-        dry_run=args.dry_run, connect_timeout_s=args.connect_timeout)
+        dry_run=args.dry_run, connect_timeout_s=args.connect_timeout,
+        viz=_deploy_viz(args))
     try:
         stats = run_deployment(s, write=print,
                                until=(lambda: not thread.is_alive()) if bridge else None)
@@ -219,6 +234,9 @@ def add_serve_commands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--sim-seed", type=int, default=100_000, help="episode seed of --sim")
     d.add_argument("--camera-size", type=size_arg, default=(64, 64), metavar="HxW",
                    help="camera view size of --sim")
+    add_viz_options(d)
+    d.add_argument("--layout", default=None, help="--viz: the skin layout JSON the robot "
+                   "wears (default: the JQ garment)")
     d.set_defaults(func=cmd_deploy)
 
 

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from univlat.cli_args import TASK_NAMES, size_arg
+from univlat.cli_viz import add_viz_options, live_viz_sink
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -21,6 +22,18 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _episode_viz(args: argparse.Namespace):
+    """The factory of each episode's rerun observer, if --viz asked for one."""
+    import functools
+
+    sink = live_viz_sink(args)
+    if sink is None:
+        return None
+    from univlat.viz.live import SimEpisodeViz
+
+    return functools.partial(SimEpisodeViz, sink, args.episodes > 1)
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from univlat.cli_args import checkpoint_dir
     from univlat.sim.evaluate import BUILTIN, EvalSettings, evaluate
@@ -31,7 +44,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     summary = evaluate(policy, out, EvalSettings(
         task=args.task, episodes=args.episodes, seed=args.seed, workers=args.workers,
         execute=args.execute, camera_size=args.camera_size, progress=not args.quiet,
-        dart_noise=args.dart_noise))
+        dart_noise=args.dart_noise, viz=_episode_viz(args)))
     print(f"{args.task} / {args.policy}: success {summary['successes']}/{summary['episodes']} "
           f"({100 * summary['success_rate']:.0f} %), stage score {summary['stage_score']:.1f}")
     for reason in summary["failure_reasons"]:
@@ -139,6 +152,7 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     e.add_argument("--dart-noise", type=float, default=0.05, metavar="SIGMA",
                    help="expert-dart: noise std in command units")
     e.add_argument("--out", default=None, help="log directory (default: runs/eval/TASK/POLICY)")
+    add_viz_options(e)
     e.add_argument("--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=cmd_eval)
 

@@ -145,6 +145,20 @@ def _places(layout: SkinLayout) -> dict[str, list[tuple[_Place, float, float]]]:
     return out
 
 
+def cell_rects(layout: SkinLayout) -> dict[str, list[np.ndarray]]:
+    """Region -> one (n, 4) array of cell rectangles (x, y, w, h; y up, cell units) per place
+    the schematic draws it, cells in row-major order (a sleeve: its axial cells): the body
+    map's geometry for other viewers (rerun)."""
+    return {r.name: [np.asarray(_cells(r, place, dx, size), np.float32)
+                     for place, dx, size in _places(layout)[r.name]] for r in layout.regions}
+
+
+OUTLINE_BOXES = tuple((dx + x, y, w, h) for dx in (0.0, BACK_DX)
+                      for x, y, w, h in ((0.0, 0.0, 10.0, 12.4), (1.3, -2.6, 3.0, 2.4),
+                                         (5.7, -2.6, 3.0, 2.4)))  # torsos and legs
+OUTLINE_HEADS = ((5.0, 14.3), (BACK_DX + 5.0, 14.3))  # centres, radius 1.4
+
+
 def _values(grid: np.ndarray, region: Region) -> np.ndarray:
     """One region's map at one time, flat in cell order; a full sleeve grid is pooled."""
     g = np.asarray(grid, dtype=np.float64)
@@ -162,11 +176,14 @@ def _outline(ax) -> None:
     from matplotlib.patches import Circle, FancyBboxPatch, Rectangle
 
     style = {"facecolor": "0.93", "edgecolor": "0.55", "linewidth": 0.6, "zorder": 0}
+    for k, (x, y, w, h) in enumerate(OUTLINE_BOXES):
+        if k % 3 == 0:  # the torso, rounded
+            ax.add_patch(FancyBboxPatch((x, y), w, h, boxstyle="round,pad=0.2", **style))
+        else:
+            ax.add_patch(Rectangle((x, y), w, h, **style))
+    for cx, cy in OUTLINE_HEADS:
+        ax.add_patch(Circle((cx, cy), 1.4, **style))
     for dx, name in ((0.0, "front"), (BACK_DX, "back")):
-        ax.add_patch(FancyBboxPatch((dx, 0.0), 10.0, 12.4, boxstyle="round,pad=0.2", **style))
-        ax.add_patch(Circle((dx + 5.0, 14.3), 1.4, **style))
-        for lx in (1.3, 5.7):
-            ax.add_patch(Rectangle((dx + lx, -2.6), 3.0, 2.4, **style))
         ax.text(dx + 5.0, -3.4, name, ha="center", va="top", fontsize=7, color="0.3")
 
 

@@ -85,8 +85,14 @@ class DeploymentLoop:
     def __init__(self, client: PolicyClient, observe: Callable[[float], dict[str, Any]],
                  sink: TokenSink, scheduler: ChunkScheduler | None = None,
                  rate_hz: float = 50.0, clock: Callable[[], float] = time.monotonic,
-                 action_key: str = "actions", guard: TokenGuard | None = None) -> None:
+                 action_key: str = "actions", guard: TokenGuard | None = None,
+                 viz: Any | None = None) -> None:
+        """`viz` (`univlat.viz.live.DeployViz`): observations, tokens and events logged as
+        they happen (swaps, held tokens, rejected chunks, blocked tokens, failed requests)."""
         self.client, self.observe, self.sink = client, observe, sink
+        self.viz = viz
+        self._t0: float | None = None
+        self._held: int | None = None  # the chunk whose run-out was last reported
         self.scheduler = scheduler or ChunkScheduler()
         v = self.scheduler.validator
         self.guard = guard or TokenGuard(v.dim, v.bound)
@@ -121,6 +127,8 @@ class DeploymentLoop:
     def tick(self) -> None:
         """One control period's work (public for tests driven by a fake clock)."""
         sch, now = self.scheduler, self.clock()
+        if self._t0 is None:
+            self._t0 = now
         try:
             result: _Result | None = self._results.get_nowait()
         except queue.Empty:
@@ -130,11 +138,22 @@ class DeploymentLoop:
             if result.error is not None:
                 log.warning("policy request failed: %s", result.error)
                 sch.request_failed(now)
+                self._say("failed", f"request failed: {result.error}")
             elif sch.result_arrived(result.chunk, result.observation_time, now):
                 self.stats.start_indices.append(sch.last_start_index)
                 self._awaiting_first = result.observation_time
+                self._say("swap", f"chunk {sch.accepted} swapped in at its token "
+                          f"{sch.last_start_index} ({1e3 * (now - result.observation_time):.0f}"
+                          " ms after its observation)")
+            else:
+                self._say("rejected", f"chunk rejected: {sch.last_verdict.reason}")
         token = self._guarded(sch.next_token())
+        if self.viz is not None and sch.holding() and self._held != sch.accepted:
+            self._held = sch.accepted
+            self._say("held", f"chunk {sch.accepted} ran out: its last token is held")
         if token is not None:
+            if self.viz is not None:
+                self.viz.token(self.frame_index, now - self._t0, token)
             self.sink.send_token(token, self.frame_index)
             self.frame_index += 1
             self.stats.tokens_sent += 1
@@ -149,6 +168,8 @@ class DeploymentLoop:
             except Exception as err:
                 log.warning("cannot build an observation: %s", err)
             else:
+                if self.viz is not None:
+                    self.viz.observation(self.frame_index, t_obs - self._t0, obs)
                 if sch.settings.rtc:
                     obs.update(sch.rtc_request(self._latency_ticks()))
                 sch.request_sent()
@@ -170,7 +191,12 @@ class DeploymentLoop:
         self.stats.tokens_blocked += 1
         log.error("token blocked before packing (%d so far): %s; holding the previous token",
                   self.stats.tokens_blocked, verdict.reason)
+        self._say("blocked", f"token blocked: {verdict.reason}")
         return self._last_good
+
+    def _say(self, kind: str, text: str) -> None:
+        if self.viz is not None:
+            self.viz.event(kind, text)
 
     def _latency_ticks(self) -> int:
         """Inference delay in ticks, from the recent round trips (3 before any)."""

@@ -53,6 +53,9 @@ class DeploySettings:
     ready_timeout_s: float = 15.0
     connect_timeout_s: float = 30.0
     dry_run: bool = False
+    # makes the loop's viewer from the camera views (univlat.viz.live.DeployViz, built by
+    # the CLI); None: no viewer
+    viz: Callable[[tuple[str, ...]], Any] | None = None
 
 
 class DryRunSink:
@@ -120,10 +123,14 @@ def run_deployment(s: DeploySettings, client: Any | None = None,
             sink.command(start=True, stop=False, planner=False)
         else:
             sink.start(planner=False)
-        loop = DeploymentLoop(client, lambda t: streams.observation(s.prompt, t), sink, sched)
+        viz = s.viz(views) if s.viz is not None else None
+        loop = DeploymentLoop(client, lambda t: streams.observation(s.prompt, t), sink, sched,
+                              viz=viz)
         try:
             return loop.run(s.duration_s, until=until)
         finally:
+            if viz is not None:
+                viz.close()
             if s.dry_run:
                 sink.command(start=False, stop=True, planner=False)
             else:

@@ -145,6 +145,14 @@ class ChunkScheduler:
         c = self.chunks[-1]
         return min(c.start + self.tick - 1 - c.start_tick, len(c.tokens) - 1)
 
+    def holding(self) -> bool:
+        """True when the token played on the last tick was past the newest chunk's end (its
+        last token held, waiting for the next chunk)."""
+        if not self.chunks:
+            return False
+        c = self.chunks[-1]
+        return c.start + self.tick - 1 - c.start_tick >= len(c.tokens)
+
     def planned_tokens(self) -> np.ndarray | None:
         """(H, D) what the current chunk plays from the tick just played on (its last token
         held): the previous actions real-time chunking inpaints onto."""

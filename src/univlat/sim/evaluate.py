@@ -44,6 +44,9 @@ class EvalSettings:
     # resumed run traces the same episodes
     trace_first: int | None = None
     dart_noise: float = 0.05  # expert-dart: the DART noise std its recording would use
+    # makes each worker's episode observer (a viewer: univlat.viz.live.SimEpisodeViz, built
+    # by the CLI; picklable for the worker processes); None: no viewer
+    viz: Callable[[], Any] | None = None
 
     def episode_seeds(self) -> list[int]:
         return list(self.seeds) if self.seeds is not None else [self.seed + i
@@ -91,6 +94,12 @@ def _init_worker(policy: str, s: EvalSettings) -> None:
     _WORKER["controller"] = _controller(policy, s.execute or _task_execute(s.task),
                                         s.dart_noise)
     _WORKER["env"] = G1SkinEnv(make_task(s.task), SimSettings(camera_size=s.camera_size))
+    _WORKER["viz"] = None
+    if s.viz is not None:
+        viz = s.viz()
+        _WORKER["viz"] = viz
+        if hasattr(_WORKER["controller"], "on_event"):
+            _WORKER["controller"].on_event = viz.event
 
 
 def _run(seed: int, snapshot_every: float, trace_dir: str | None) -> dict[str, Any]:
@@ -99,7 +108,8 @@ def _run(seed: int, snapshot_every: float, trace_dir: str | None) -> dict[str, A
 
     env, ctrl = _WORKER["env"], _WORKER["controller"]
     t0 = time.perf_counter()
-    rec = run_episode(env, ctrl, seed, snapshot_every=snapshot_every)
+    rec = run_episode(env, ctrl, seed, snapshot_every=snapshot_every,
+                      observer=_WORKER.get("viz"))
     row = {"seed": seed, **rec.result.to_dict(), "steps": rec.steps,
            "sim_seconds": rec.steps / 50, "wall_seconds": time.perf_counter() - t0,
            "params": rec.params}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,8 @@ class PolicyController:
         self.history_len = predictor.policy.cfg.tactile.history
         self.instruction: str | None = None
         self.validator = ChunkValidator(horizon, predictor.policy.cfg.action_dim)
+        # (kind, text) as they happen: chunk boundaries, rejected chunks, held tokens (a viewer)
+        self.on_event: Callable[[str, str], None] | None = None
 
     def reset(self, env: G1SkinEnv, seed: int) -> None:
         self.generator = torch.Generator().manual_seed(seed)
@@ -84,13 +87,23 @@ class PolicyController:
             self.inference_seconds.append(time.perf_counter() - t0)
             self.chunks += 1
             self.since_request = 0
-            if self.validator(chunk).ok:
+            verdict = self.validator(chunk)
+            if verdict.ok:
                 self.chunk, self.cursor = chunk, 0
+                self._say("chunk", f"chunk {self.chunks}: {self.execute} of {len(chunk)} "
+                          f"tokens played ({1e3 * self.inference_seconds[-1]:.0f} ms)")
             else:
                 self.chunks_rejected += 1
+                self._say("rejected", f"chunk {self.chunks} rejected: {verdict.reason}")
         self.since_request += 1
         if self.chunk is None:  # every chunk so far rejected: stand
             return encode_command()
+        if self.cursor == len(self.chunk):
+            self._say("held", "chunk ran out: its last token is held")
         token = self.chunk[min(self.cursor, len(self.chunk) - 1)]  # held past the end
         self.cursor += 1
         return token
+
+    def _say(self, kind: str, text: str) -> None:
+        if self.on_event is not None:
+            self.on_event(kind, text)

@@ -150,19 +150,27 @@ def touched_devices(env: G1SkinEnv) -> list[str]:
 
 def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: bool = False,
                 snapshot_every: float = 0.0,
-                on_step: Callable[[int], None] | None = None) -> EpisodeRecord:
+                on_step: Callable[[int], None] | None = None,
+                observer: Any | None = None) -> EpisodeRecord:
     """Reset with `seed`, run until the task's timeout or `done`, evaluate: through the task's
-    Gymnasium environment (`univlat.sim.gym_env`), the one episode loop there is."""
+    Gymnasium environment (`univlat.sim.gym_env`), the one episode loop there is.
+
+    `observer` (a viewer: `univlat.viz.live.SimEpisodeViz`) gets start(env, seed), then
+    step(env, obs, action) for every step and finish(env, result)."""
     from univlat.sim.gym_env import G1TaskEnv
 
     episode = G1TaskEnv(sim=env)
     episode.reset(seed=seed)
     obs = episode.recording_observation
     controller.reset(env, seed)
+    if observer is not None:
+        observer.start(env, seed)
     frames, snaps, notes, states, poses = [], [], [], [], []
     snap_steps = round(snapshot_every * 50) if snapshot_every else 0
     for k in range(env.max_steps):
         action = np.asarray(controller(env, obs), np.float32)
+        if observer is not None:
+            observer.step(env, obs, action)
         if keep_frames:  # the demonstrated token: a DART expert's clean decision
             label = getattr(controller, "label", None)
             frames.append({**obs, "action.motion_token": action if label is None else label})
@@ -178,6 +186,8 @@ def run_episode(env: G1SkinEnv, controller: Controller, seed: int, keep_frames: 
         if terminated or truncated:
             break
     result = episode.result
+    if observer is not None:
+        observer.finish(env, result)
     return EpisodeRecord(seed, env.params, result, env.step_index, frames,
                          np.asarray(env.skin_times) if keep_frames else None,
                          env.skin_frames if keep_frames else None, snaps, notes,
