@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; before anything imports mujoco
 if os.environ.get("PYTEST_XDIST_WORKER"):
@@ -68,3 +69,13 @@ def write_tiny_checkpoint(path, variant: str = "univlat", with_skin_path: bool =
     from univlat.serve.smoke import write_untrained_checkpoint
 
     return write_untrained_checkpoint(path, variant, with_skin_path=with_skin_path)
+
+
+# The LeRobot environment that tests marked `lerobot` run LeRobot's own code in
+LEROBOT_PYTHON = Path(os.environ.get("LEROBOT_PYTHON",
+                                     Path.home() / ".cache/lerobot-ref-venv/bin/python"))
+LEROBOT_MARKS = [
+    pytest.mark.lerobot,
+    pytest.mark.skipif(not LEROBOT_PYTHON.is_file(),
+                       reason=f"no LeRobot environment at {LEROBOT_PYTHON} (LEROBOT_PYTHON)"),
+]

@@ -1,5 +1,5 @@
 """The packages import in one direction: {config, streaming_stats} -> tactile -> data ->
-model -> train -> {serve, sim} -> eval -> cli. Lazy imports inside functions count: they run
+model -> train -> {serve, sim} -> eval -> viz -> cli. Lazy imports inside functions count: they run
 too."""
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ ROOT = Path(__file__).resolve().parents[1] / "src" / "univlat"
 #: a module may import from its own rank or below, never above
 RANK = {"config": 0, "streaming_stats": 0, "tactile": 1, "data": 2, "model": 3, "train": 4,
         "serve": 5, "sim": 5, "eval": 6, "demo": 6,
-        "cli_args": 7, "cli": 8, "cli_eval": 8, "cli_serve": 8, "cli_sim": 8, "cli_checkpoint": 8,
+        "viz": 7, "cli_args": 7, "cli": 8, "cli_eval": 8, "cli_serve": 8, "cli_sim": 8,
+        "cli_checkpoint": 8, "cli_viz": 8,
         "__main__": 9}
 
 

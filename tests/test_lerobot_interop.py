@@ -14,17 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import LEROBOT_MARKS, LEROBOT_PYTHON
 
 pytest.importorskip("pyarrow")
 pytest.importorskip("av")
 
-LEROBOT_PYTHON = Path(os.environ.get("LEROBOT_PYTHON",
-                                     Path.home() / ".cache/lerobot-ref-venv/bin/python"))
-pytestmark = [
-    pytest.mark.lerobot,
-    pytest.mark.skipif(not LEROBOT_PYTHON.is_file(),
-                       reason=f"no LeRobot environment at {LEROBOT_PYTHON} (LEROBOT_PYTHON)"),
-]
+pytestmark = LEROBOT_MARKS
 
 READ_SCRIPT = """
 import json, sys

@@ -16,19 +16,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import LEROBOT_MARKS, LEROBOT_PYTHON
 
 pytest.importorskip("pyarrow")
 pytest.importorskip("av")
 pytest.importorskip("transformers")
 
 ROOT = Path(__file__).resolve().parents[1]
-LEROBOT_PYTHON = Path(os.environ.get("LEROBOT_PYTHON",
-                                     Path.home() / ".cache/lerobot-ref-venv/bin/python"))
-pytestmark = [
-    pytest.mark.lerobot,
-    pytest.mark.skipif(not LEROBOT_PYTHON.is_file(),
-                       reason=f"no LeRobot environment at {LEROBOT_PYTHON} (LEROBOT_PYTHON)"),
-]
+pytestmark = LEROBOT_MARKS
 
 
 def _run(args: list[str], cwd: Path, timeout: int = 900) -> subprocess.CompletedProcess:

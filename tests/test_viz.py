@@ -247,3 +247,13 @@ def test_a_simulated_episode_is_logged_live_with_the_taxels_where_the_robot_is(t
              for t in ts]
     assert texts[0].startswith("task: ")  # the instruction first, the outcome last
     assert texts[-1] == "success" or texts[-1].startswith("failed: ")
+
+
+def test_without_a_display_the_viewer_is_not_spawned_blindly(monkeypatch, dataset, capsys):
+    from univlat.cli import main
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert main(["viz", str(dataset), "--quiet"]) == 2
+    assert "--save FILE.rrd" in capsys.readouterr().err

@@ -4,6 +4,8 @@ rerun; and the `--viz` options other commands share."""
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 from typing import Any
 
 
@@ -29,6 +31,11 @@ def viz_sink(args: argparse.Namespace) -> dict[str, Any]:
         return {"save": args.viz_save}
     if args.viz_connect:
         return {"connect": args.viz_connect}
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                 or os.environ.get("WAYLAND_DISPLAY")):
+        raise ValueError("no display to open a rerun viewer on (DISPLAY is unset): write a "
+                         "file with --save FILE.rrd (or --viz-save) and open it where there is "
+                         "one, or send to a running viewer with --connect URL")
     return {"spawn": True}
 
 

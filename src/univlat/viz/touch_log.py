@@ -39,6 +39,7 @@ APP_ID = "univlat"
 EVENT_LEVELS = {"task": "INFO", "chunk": "DEBUG", "swap": "INFO", "held": "WARN",
                 "rejected": "WARN", "blocked": "ERROR", "failed": "ERROR"}
 JPEG_QUALITY = 90
+FLUSH_TIMEOUT_S = 10.0
 
 
 class TouchLog:
@@ -93,7 +94,7 @@ class TouchLog:
             rrb.TextLogView(origin="events", name="events"))
         return rrb.Blueprint(rrb.Horizontal(left, rrb.Grid(*grids), right,
                                             column_shares=[2, 2, 3]),
-                             rrb.TimePanel(state="collapsed"))
+                             rrb.TimePanel(timeline="frame_index"))
 
     def _static(self, state_names: Sequence[str] | None) -> None:
         rr, rec = self.rr, self.rec
@@ -162,7 +163,7 @@ class TouchLog:
                                                                                    "INFO")))
 
     def close(self) -> None:
-        self.rec.flush()
+        self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)  # a viewer that went away must not hang us
         self.rec.disconnect()
 
 
