@@ -108,8 +108,7 @@ class Schematic:
 
     def values(self, per_region: list[np.ndarray]) -> np.ndarray:
         """(N,) the value of each cell, from `schematic_values`."""
-        return np.array([per_region[r][i] for r, i in zip(self.region, self.index, strict=True)],
-                        np.float32)
+        return _gather(per_region, self.region, self.index)
 
     @property
     def centres(self) -> np.ndarray:
@@ -128,9 +127,14 @@ class BodyPoints:
 
     def values(self, grids: list[np.ndarray]) -> np.ndarray:
         """(N,) each taxel's corrected count, from full region grids."""
-        flat = [np.asarray(g, np.float32).ravel() for g in grids]
-        return np.array([flat[r][c] for r, c in zip(self.regions, self.cells, strict=True)],
-                        np.float32)
+        return _gather(grids, self.regions, self.cells)
+
+
+def _gather(per_region: list[np.ndarray], region: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """values[k] = per_region[region[k]].flat[index[k]], in one indexing."""
+    flat = [np.asarray(v, np.float32).ravel() for v in per_region]
+    offsets = np.cumsum([0] + [len(v) for v in flat[:-1]])
+    return np.concatenate(flat)[offsets[region] + index]
 
 
 def body_points(env) -> BodyPoints:
