@@ -4,6 +4,9 @@ chunk boundaries, swaps, held tokens and validity verdicts as they happen."""
 
 from __future__ import annotations
 
+import logging
+import queue
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +15,8 @@ import numpy as np
 from univlat.tactile.layout import SkinLayout
 from univlat.viz.skin_view import SkinGrids, body_points
 from univlat.viz.touch_log import TouchLog
+
+log = logging.getLogger(__name__)
 
 IMAGE_PREFIX, TACTILE_PREFIX, STATE = "observation.images.", "observation.tactile.", \
     "observation.state"
@@ -106,7 +111,13 @@ class DeployViz:
     """`univlat deploy --viz`: the robot's loop in rerun. Observations (cameras, state, the
     newest skin frame against the robot's standing baseline) are logged when the loop takes
     one for a request; every token sent is logged on its tick; events as the loop sees them.
-    The taxels are drawn on the G1 standing (the real robot's pose is not modelled here)."""
+    The taxels are drawn on the G1 standing (the real robot's pose is not modelled here).
+
+    The control thread only enqueues: a logging thread does the encoding, so a tick never
+    waits on the viewer; when the queue is full (the viewer falls behind) items are dropped
+    and counted, never the tick delayed."""
+
+    QUEUE = 256
 
     def __init__(self, layout: SkinLayout, views: tuple[str, ...], sink: dict[str, Any],
                  deadband: float = 2.0, name: str = "deployment") -> None:
@@ -116,12 +127,52 @@ class DeployViz:
         self.log = TouchLog.open(layout, views, name=name,
                                  body=standing_body_points(layout), **sink)
         self._frame, self._t = 0, 0.0
+        self.dropped = 0
+        self._queue: queue.Queue = queue.Queue(maxsize=self.QUEUE)
+        self._worker = threading.Thread(target=self._drain, name="univlat-viz", daemon=True)
+        self._worker.start()
+
+    # -- the control thread's side: enqueue only
+    def _put(self, item: tuple) -> None:
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+
+    def observation(self, frame_index: int, t: float, obs: dict[str, Any]) -> None:
+        self._put(("observation", frame_index, t, obs))
+
+    def token(self, frame_index: int, t: float, token: np.ndarray) -> None:
+        self._put(("token", frame_index, t, np.array(token, np.float32)))
+
+    def event(self, kind: str, text: str) -> None:
+        self._put(("event", kind, text))
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._worker.join(timeout=30)
+        if self.dropped:
+            log.warning("rerun: %d items dropped (the viewer fell behind)", self.dropped)
+        self.log.close()
+
+    # -- the logging thread's side
+    def _drain(self) -> None:
+        while (item := self._queue.get()) is not None:
+            kind, *args = item
+            if kind == "observation":
+                self._observation(*args)
+            elif kind == "token":
+                self._at(*args[:2])
+                self.log.vectors(action=args[2])
+            else:
+                self.log.set_time(self._frame, self._t)
+                self.log.event(*args)
 
     def _at(self, frame_index: int, t: float) -> None:
         self._frame, self._t = frame_index, t
         self.log.set_time(frame_index, t)
 
-    def observation(self, frame_index: int, t: float, obs: dict[str, Any]) -> None:
+    def _observation(self, frame_index: int, t: float, obs: dict[str, Any]) -> None:
         self._at(frame_index, t)
         self.log.cameras({v: obs[IMAGE_PREFIX + v] for v in self.log.views
                           if IMAGE_PREFIX + v in obs})
@@ -133,14 +184,3 @@ class DeployViz:
                                           np.zeros_like(newest[d])), np.float32)
                     for d in devices}
             self.log.skin(SkinGrids(self.layout, self.deadband, baseline=base).step(newest))
-
-    def token(self, frame_index: int, t: float, token: np.ndarray) -> None:
-        self._at(frame_index, t)
-        self.log.vectors(action=token)
-
-    def event(self, kind: str, text: str) -> None:
-        self.log.set_time(self._frame, self._t)
-        self.log.event(kind, text)
-
-    def close(self) -> None:
-        self.log.close()
