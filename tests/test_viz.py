@@ -257,3 +257,29 @@ def test_without_a_display_the_viewer_is_not_spawned_blindly(monkeypatch, datase
     monkeypatch.setattr(sys, "platform", "linux")
     assert main(["viz", str(dataset), "--quiet"]) == 2
     assert "--save FILE.rrd" in capsys.readouterr().err
+
+
+def test_sim_eval_viz_writes_each_episode_through_its_worker(tmp_path):
+    pytest.importorskip("mujoco")
+    pytest.importorskip("gymnasium")
+    from univlat.cli import main
+
+    out = tmp_path / "run.rrd"
+    assert main(["sim", "eval", "--policy", "stand", "--task", "backtap", "--episodes", "1",
+                 "--workers", "1", "--viz-save", str(out), "--quiet",
+                 "--out", str(tmp_path / "eval")]) == 0
+    rows = _rows(out)  # one episode: the file under its own name
+    assert len(_frames(rows["/state"])) == 1500  # the whole 30 s episode at 50 Hz
+    texts = [t for b in rows["/events/task"] for ts in b.column("TextLog:text").to_pylist()
+             for t in ts]
+    assert texts[-1].startswith("failed: ")  # standing never walks with the touch
+
+
+def test_sim_eval_viz_without_rerun_fails_before_any_episode(monkeypatch, tmp_path, capsys):
+    from univlat.cli import main
+
+    monkeypatch.setitem(sys.modules, "rerun", None)
+    assert main(["sim", "eval", "--policy", "stand", "--task", "backtap", "--episodes", "1",
+                 "--viz", "--quiet", "--out", str(tmp_path / "eval")]) == 2
+    assert "univlat[viz]" in capsys.readouterr().err
+    assert not (tmp_path / "eval" / "episodes.jsonl").exists()
