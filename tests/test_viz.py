@@ -63,7 +63,7 @@ def test_a_saved_episode_holds_every_view_once_per_frame(recording):
     _, rows = recording
     layout = jq_garment()
     expected = {"/cameras/ego_view_left", "/cameras/ego_view_right", "/state", "/action",
-                "/skin/body/cells", "/skin/body/contacts", "/skin/robot/taxels", "/skin/mean",
+                "/skin/body/map", "/skin/body/contacts", "/skin/robot/taxels", "/skin/mean",
                 *(f"/skin/grid/{r}" for r in layout.region_names)}
     assert expected <= set(rows), sorted(expected - set(rows))
     for entity in expected:
@@ -283,3 +283,29 @@ def test_sim_eval_viz_without_rerun_fails_before_any_episode(monkeypatch, tmp_pa
                  "--viz", "--quiet", "--out", str(tmp_path / "eval")]) == 2
     assert "univlat[viz]" in capsys.readouterr().err
     assert not (tmp_path / "eval" / "episodes.jsonl").exists()
+
+
+def test_the_body_map_image_fills_each_cell_with_its_colour():
+    from univlat.viz.skin_view import BodyMapImage, Schematic, colour_map
+
+    s = Schematic.of(jq_garment())
+    image = BodyMapImage(s)
+    values = np.zeros(len(s.mins), np.float32)
+    k = int(np.flatnonzero(s.region == 1)[7])  # a central-back cell
+    values[k] = 45.0
+    img = image.render(values)
+    col, row = image.to_pixels(s.centres[k:k + 1])[0].astype(int)
+    np.testing.assert_array_equal(img[row, col], colour_map(45.0))
+    others = image.cell_of_pixel >= 0
+    others &= image.cell_of_pixel != k
+    assert (img[others] == colour_map(0.0)).all()
+    assert (img[0, 0] == BodyMapImage.BACKGROUND).all()
+
+
+def test_viz_logs_a_span_of_frames(dataset, tmp_path):
+    from univlat.cli import main
+
+    path = tmp_path / "span.rrd"
+    assert main(["viz", str(dataset), "--frames", "10:25", "--save", str(path), "--quiet"]) == 0
+    assert _frames(_rows(path)["/state"]) == list(range(10, 25))
+    assert main(["viz", str(dataset), "--frames", "30:99", "--save", str(path), "--quiet"]) == 2

@@ -56,11 +56,23 @@ def cmd_viz(args: argparse.Namespace) -> int:
 
     summary = log_dataset_episode(args.dataset, args.episode, load_layout(args.layout),
                                   deadband=args.deadband, baseline_frames=args.baseline_frames,
-                                  progress=not args.quiet, **viz_sink(args))
+                                  progress=not args.quiet, frames=args.frames,
+                                  **viz_sink(args))
     where = args.viz_save or args.viz_connect or "the rerun viewer"
     print(f"logged {summary['frames']} frames ({len(summary['cameras'])} cameras, skin "
           f"{summary['skin'] or 'none'}, {summary['events']} events) to {where}")
     return 0
+
+
+def _frame_span(text: str) -> tuple[int, int | None]:
+    start, sep, stop = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        return int(start or 0), (int(stop) if stop else None)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:STOP frame indices, got {text!r}"
+                                         ) from None
 
 
 def add_viz_command(sub: argparse._SubParsersAction) -> None:
@@ -72,6 +84,8 @@ def add_viz_command(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--episode", type=bounded_int(0), default=0,
                    help="episode position in the dataset")
     add_viz_options(v, live=False)
+    v.add_argument("--frames", type=_frame_span, default=None, metavar="START:STOP",
+                   help="log only these frames of the episode (STOP may be left out)")
     v.add_argument("--layout", default=None, help="skin layout JSON (default: the JQ garment)")
     v.add_argument("--deadband", type=finite_float(0.0), default=2.0,
                    help="counts below this after the baseline are noise (shown as 0)")

@@ -26,12 +26,23 @@ def _names(feature: dict | None) -> list[str] | None:
     return [str(n) for n in names] if isinstance(names, list) else None
 
 
+def _frame_range(frames: tuple[int, int | None] | None, n: int, name: str) -> tuple[int, int]:
+    if frames is None:
+        return 0, n
+    start, stop = frames[0], n if frames[1] is None else frames[1]
+    if not 0 <= start < stop <= n:
+        raise ValueError(f"--frames: {name} has frames 0..{n}; got {start}:{frames[1] or ''}")
+    return start, stop
+
+
 def log_dataset_episode(root: str | Path, episode: int, layout: SkinLayout | None = None,
                         save: str | Path | None = None, connect: str | None = None,
                         spawn: bool = False, deadband: float = 2.0, baseline_frames: int = 10,
-                        progress: bool = True) -> dict[str, Any]:
+                        progress: bool = True, frames: tuple[int, int | None] | None = None
+                        ) -> dict[str, Any]:
     """Log episode `episode` (its position in the dataset) of the LeRobot dataset at `root`;
-    returns what was logged (frames, cameras, skin devices, events)."""
+    `frames` (start, stop) logs only that part (the skin baseline still from the episode's
+    first frames). Returns what was logged (frames, cameras, skin devices, events)."""
     from univlat.data.lerobot import LeRobotDataset
     from univlat.eval.contact import dataset_events
 
@@ -64,13 +75,15 @@ def log_dataset_episode(root: str | Path, episode: int, layout: SkinLayout | Non
                         state_names=_names(ds.feature("observation.state")), body=body)
     grids = (SkinGrids(layout, deadband, baseline_frames).episode(
         {d: arrays[TACTILE_PREFIX + d] for d in layout.device_names}) if skin else None)
+    start, stop = _frame_range(frames, n, name)
     events = dataset_events(root, episode)
-    next_event = 0
     times = arrays["timestamp"].astype(np.float64)
-    for i in tqdm(range(n), desc=f"rerun {name}", unit="frame", disable=not progress,
-                  leave=False):
+    events = [e for e in events if e[0] >= times[start]]
+    next_event = 0
+    for i in tqdm(range(start, stop), desc=f"rerun {name}", unit="frame",
+                  disable=not progress, leave=False):
         out.set_time(int(arrays["frame_index"][i]), float(times[i]))
-        if i == 0 and task:
+        if i == start and task:
             out.event("task", f"task: {task}")
         while next_event < len(events) and events[next_event][0] <= times[i]:
             out.event("task", events[next_event][1])
@@ -81,8 +94,8 @@ def log_dataset_episode(root: str | Path, episode: int, layout: SkinLayout | Non
         if grids is not None:
             out.skin([g[i] for g in grids])
     out.close()
-    summary = {"frames": n, "cameras": views, "skin": devices, "events": len(events),
+    summary = {"frames": stop - start, "cameras": views, "skin": devices, "events": len(events),
                "task": task, "body_3d": body is not None}
-    log.info("rerun: %s, %d frames, cameras %s, skin %s%s", name, n, views, devices,
+    log.info("rerun: %s, %d frames, cameras %s, skin %s%s", name, stop - start, views, devices,
              f" -> {save}" if save else "")
     return summary

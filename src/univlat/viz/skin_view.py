@@ -13,11 +13,12 @@ from functools import lru_cache
 
 import numpy as np
 
-from univlat.eval.bodymap import CMAP, VMAX, cell_rects
+from univlat.eval.bodymap import CMAP, OUTLINE_BOXES, OUTLINE_HEADS, VMAX, cell_rects
 from univlat.tactile.layout import SkinLayout
 from univlat.tactile.preprocess import TactilePreprocessor, estimate_baseline, pool_sleeve
 
 IMAGE_CELL_PX = 8  # a taxel's side in a grid image
+MAP_PX = 12  # pixels per schematic cell unit in the body map image
 LUT_SIZE = 256
 TOUCHED = 5.0  # corrected counts: a taxel at or above this is drawn as a contact point
 
@@ -113,6 +114,59 @@ class Schematic:
     @property
     def centres(self) -> np.ndarray:
         return self.mins + self.sizes / 2
+
+
+class BodyMapImage:
+    """The schematic rasterised: filled cells (a viewer's 2-D boxes are outlines only) over
+    the grey torso, head and leg outline, `MAP_PX` pixels per cell unit, y down."""
+
+    BACKGROUND, BODY = (255, 255, 255), (228, 228, 228)
+
+    def __init__(self, schematic: Schematic, px: int = MAP_PX, margin: float = 0.6) -> None:
+        self.schematic, self.px = schematic, px
+        boxes = np.asarray(OUTLINE_BOXES, np.float64)
+        lo = np.minimum(schematic.mins.min(0), boxes[:, :2].min(0)) - margin
+        hi = np.maximum((schematic.mins + schematic.sizes).max(0),
+                        (boxes[:, :2] + boxes[:, 2:]).max(0))
+        hi = np.maximum(hi, np.asarray(OUTLINE_HEADS).max(0) + 1.4) + margin
+        self.lo, self.hi = lo, hi
+        w, h = np.ceil((hi - lo) * px).astype(int)
+        self.background = np.empty((h, w, 3), np.uint8)
+        self.background[:] = self.BACKGROUND
+        for x, y, bw, bh in boxes:
+            self._fill(self.background, x, y, bw, bh, self.BODY, inset=0)
+        yy, xx = np.mgrid[0:h, 0:w]
+        for cx, cy in OUTLINE_HEADS:
+            px_c = self.to_pixels(np.array([[cx, cy]]))[0]
+            self.background[(xx - px_c[0]) ** 2 + (yy - px_c[1]) ** 2 <= (1.4 * px) ** 2] = \
+                self.BODY
+        self.cell_of_pixel = np.full((h, w), -1, np.intp)
+        for k, ((x, y), (bw, bh)) in enumerate(zip(schematic.mins, schematic.sizes,
+                                                    strict=True)):
+            self._fill(self.cell_of_pixel, x, y, bw, bh, k, inset=1)
+
+    def _rows_cols(self, x: float, y: float, w: float, h: float, inset: int):
+        (c0, r0), (c1, r1) = self.to_pixels(np.array([[x, y + h], [x + w, y]])).round(
+            ).astype(int)
+        return slice(r0 + inset, max(r0 + inset, r1 - inset)), \
+            slice(c0 + inset, max(c0 + inset, c1 - inset))
+
+    def _fill(self, target: np.ndarray, x, y, w, h, value, inset: int) -> None:
+        rows, cols = self._rows_cols(x, y, w, h, inset)
+        target[rows, cols] = value
+
+    def to_pixels(self, xy: np.ndarray) -> np.ndarray:
+        """Schematic (x, y up) -> image (column, row) pixel coordinates."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        return np.stack([(xy[:, 0] - self.lo[0]) * self.px,
+                         (self.hi[1] - xy[:, 1]) * self.px], axis=1)
+
+    def render(self, values: np.ndarray, vmax: float = VMAX) -> np.ndarray:
+        """(N,) cell values (`Schematic.values`) -> (H, W, 3) uint8 body map."""
+        img = self.background.copy()
+        on = self.cell_of_pixel >= 0
+        img[on] = colour_map(np.asarray(values)[self.cell_of_pixel[on]], vmax)
+        return img
 
 
 @dataclass(frozen=True)

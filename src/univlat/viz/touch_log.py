@@ -5,8 +5,8 @@ Entities:
     cameras/<view>            the robot's cameras (JPEG-compressed)
     state, action             the proprioception and the motion tokens, one series per dim
     skin/grid/<region>        each patch's and sleeve's taxel grid as a colour-mapped image
-    skin/body/cells           the 2-D front/back body map (boxes coloured by touch)
-    skin/body/contacts        its touched cells as points (size by count)
+    skin/body/map             the 2-D front/back body map (cells filled by touch)
+    skin/body/contacts        its touched cells as points on it (size by count)
     skin/robot/{taxels,links} the taxels on the robot in 3-D, and its links
     skin/mean                 each region's mean corrected count over time
     events/<kind>             task events, chunk boundaries, swaps, held tokens, validity
@@ -21,11 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from univlat.eval.bodymap import OUTLINE_BOXES, OUTLINE_HEADS, VMAX
+from univlat.eval.bodymap import VMAX
 from univlat.tactile.layout import SkinLayout
 from univlat.viz import require_rerun
 from univlat.viz.skin_view import (
     TOUCHED,
+    BodyMapImage,
     BodyPoints,
     Schematic,
     colour_map,
@@ -52,6 +53,7 @@ class TouchLog:
         self.rr = require_rerun()
         self.rec, self.layout, self.views, self.vmax = rec, layout, tuple(views), vmax
         self.schematic = Schematic.of(layout)
+        self.body_map = BodyMapImage(self.schematic)
         self.body = body
         self._static(state_names)
 
@@ -84,8 +86,8 @@ class TouchLog:
         cams = [rrb.Spatial2DView(origin=f"cameras/{v}", name=v) for v in self.views]
         grids = [rrb.Spatial2DView(origin=f"skin/grid/{r.name}", name=r.name.replace("_", " "))
                  for r in self.layout.regions]
-        left = rrb.Vertical(*cams, rrb.Spatial2DView(origin="skin/body", name="body map"),
-                            row_shares=[1] * len(cams) + [2])
+        body = rrb.Spatial2DView(origin="skin/body", name="body map: front | back")
+        left = rrb.Vertical(*cams, body, row_shares=[1] * len(cams) + [2])
         right = rrb.Vertical(
             rrb.Spatial3DView(origin="skin/robot", name="skin on the robot"),
             rrb.TimeSeriesView(origin="skin/mean", name="region means (counts)"),
@@ -98,13 +100,6 @@ class TouchLog:
 
     def _static(self, state_names: Sequence[str] | None) -> None:
         rr, rec = self.rr, self.rec
-        boxes = np.asarray(OUTLINE_BOXES, np.float32)
-        rec.log("skin/body/outline", rr.Boxes2D(mins=_top_left(boxes[:, :2], boxes[:, 2:]),
-                                               sizes=boxes[:, 2:], colors=[225, 225, 225],
-                                               draw_order=0.0), static=True)
-        rec.log("skin/body/heads", rr.Points2D(_flip(np.asarray(OUTLINE_HEADS)), radii=1.4,
-                                               colors=[225, 225, 225], draw_order=0.5),
-                static=True)
         if state_names:
             rec.log("state", rr.SeriesLines(names=list(state_names)), static=True)
         rec.log("skin/mean", rr.SeriesLines(names=list(self.layout.region_names)), static=True)
@@ -140,14 +135,12 @@ class TouchLog:
         rec.log("skin/mean", rr.Scalars([float(np.mean(g)) for g in grids]))
         s = self.schematic
         values = s.values(schematic_values(grids, self.layout))
-        rec.log("skin/body/cells", rr.Boxes2D(mins=_top_left(s.mins, s.sizes),
-                                              sizes=s.sizes, colors=colour_map(values,
-                                                                               self.vmax),
-                                              draw_order=1.0))
+        rec.log("skin/body/map", rr.Image(self.body_map.render(values, self.vmax)))
         on = values >= TOUCHED
         rec.log("skin/body/contacts", rr.Points2D(
-            _flip(s.centres[on]), radii=0.25 + 0.5 * np.clip(values[on] / self.vmax, 0, 1),
-            colors=colour_map(values[on], self.vmax), draw_order=2.0))
+            self.body_map.to_pixels(s.centres[on]),
+            radii=self.body_map.px * (0.25 + 0.35 * np.clip(values[on] / self.vmax, 0, 1)),
+            colors=[200, 0, 40], draw_order=2.0))
         body = body or self.body
         if body is not None:
             if body is not self.body:
@@ -165,14 +158,3 @@ class TouchLog:
     def close(self) -> None:
         self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)  # a viewer that went away must not hang us
         self.rec.disconnect()
-
-
-def _top_left(mins: np.ndarray, sizes: np.ndarray) -> np.ndarray:
-    """A y-up rectangle's lower-left corner -> its top-left in rerun's y-down 2-D space."""
-    return _flip(np.asarray(mins, np.float32) + np.asarray(sizes, np.float32) * [0, 1])
-
-
-def _flip(xy: np.ndarray) -> np.ndarray:
-    """The schematic's y-up cell units to rerun's 2-D image convention (y down)."""
-    xy = np.asarray(xy, np.float32).reshape(-1, 2)
-    return xy * np.array([1.0, -1.0], np.float32)
