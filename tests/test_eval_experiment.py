@@ -188,10 +188,14 @@ def test_stage_timings_survive_a_resume(fake_pipeline, tmp_path):
     assert "backtap/embedded/no_tactile/seed42/eval" in first
     assert "backtap/embedded/univlat/seed42/train" in first and "total" not in first
     fake_pipeline["stop_after"] = None
+    assert "backtap/embedded/load+encode" in first
+    first["backtap/embedded/load+encode"] = 100.0  # an interrupted session's long encode
+    (tmp_path / "timings.json").write_text(json.dumps(first))
     s2 = E.ExperimentSettings.quick(variants=("no_tactile", "univlat"), episodes=3,
                                     out_dir=tmp_path, progress=False)
     E.run_experiment(s2)
     second = json.loads((tmp_path / "timings.json").read_text())
+    assert second["backtap/embedded/load+encode"] >= 100.0  # encoding again adds, as the rest
     assert second["backtap/embedded/no_tactile/seed42/eval"] == \
         first["backtap/embedded/no_tactile/seed42/eval"]  # not rerun: kept, not lost
     assert "backtap/embedded/univlat/seed42/eval" in second and "total" in second

@@ -298,7 +298,8 @@ def _train_standin(cell: Cell, kind: str, s: ExperimentSettings, data: Path,
             inputs[kind] = lerobot_training_inputs([data], cfg, layout, encoder,
                                                    cache_dir=s.out_dir / "cache",
                                                    progress=s.progress)
-            s.timings[f"{cell.task}/{kind}/load+encode"] = round(time.time() - t0, 1)
+            key = f"{cell.task}/{kind}/load+encode"  # a resumed run adds, as every stage
+            s.timings[key] = round(s.timings.get(key, 0.0) + time.time() - t0, 1)
         return inputs[kind]
 
     return train_or_reuse(cfg, load, run_dir, s.progress)
