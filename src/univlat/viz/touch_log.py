@@ -41,6 +41,7 @@ EVENT_LEVELS = {"task": "INFO", "chunk": "DEBUG", "swap": "INFO", "held": "WARN"
                 "rejected": "WARN", "blocked": "ERROR", "failed": "ERROR"}
 JPEG_QUALITY = 90
 FLUSH_TIMEOUT_S = 10.0
+EYE_POSITION, EYE_TARGET = (-0.75, -0.6, 1.25), (0.0, 0.0, 0.95)  # the 3-D view's first eye (m)
 
 
 class TouchLog:
@@ -89,7 +90,10 @@ class TouchLog:
         body = rrb.Spatial2DView(origin="skin/body", name="body map: front | back")
         left = rrb.Vertical(*cams, body, row_shares=[1] * len(cams) + [2])
         right = rrb.Vertical(
-            rrb.Spatial3DView(origin="skin/robot", name="skin on the robot"),
+            rrb.Spatial3DView(origin="skin/robot", name="skin on the robot",
+                              eye_controls=rrb.EyeControls3D(  # behind and beside the G1
+                                  position=EYE_POSITION, look_target=EYE_TARGET,
+                                  eye_up=(0.0, 0.0, 1.0), tracking_entity="skin/robot/taxels")),
             rrb.TimeSeriesView(origin="skin/mean", name="region means (counts)"),
             rrb.Tabs(rrb.TimeSeriesView(origin="state", name="state"),
                      rrb.TimeSeriesView(origin="action", name="action")),
