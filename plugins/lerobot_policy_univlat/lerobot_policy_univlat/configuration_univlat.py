@@ -18,11 +18,11 @@ from torch.optim.lr_scheduler import LambdaLR
 
 from univlat.config import VARIANT_BACKBONES, VARIANTS, OptimConfig, PolicyConfig, make_config
 from univlat.model.checkpoint_io import release_kind
+from univlat.model.lerobot_adapter import ACTION, STATE, TACTILE_PREFIX, observation_offsets
 from univlat.tactile.layout import load_layout
 from univlat.train.schedule import lr_factor
 
-STATE_KEY, ACTION_KEY = "observation.state", "action"
-TACTILE_PREFIX = "observation.tactile."
+STATE_KEY, ACTION_KEY = STATE, ACTION
 #: the univlat preset whose recipe and widths a base family trains with
 PRESET_OF_KIND = {"gr00t": "gr00t", "pi05": "pi05"}
 
@@ -115,7 +115,7 @@ class UniVLaTConfig(PreTrainedConfig):
 
     @property
     def observation_delta_indices(self) -> list[int]:
-        return list(range(1 - self.history, self.futures + 1))
+        return observation_offsets(self.history, self.futures)
 
     @property
     def action_delta_indices(self) -> list[int]:

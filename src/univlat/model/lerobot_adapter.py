@@ -31,6 +31,11 @@ BASELINE_PREFIX = "observation.tactile_baseline."
 ACTION = "action"
 
 
+def observation_offsets(history: int, futures: int) -> list[int]:
+    """Frame offsets every observation key is read at: the history, then the futures."""
+    return list(range(1 - history, futures + 1))
+
+
 def _pad(batch: dict, key: str) -> torch.Tensor | None:
     pad = batch.get(f"{key}_is_pad")
     return None if pad is None else pad.bool()
@@ -66,7 +71,7 @@ class LeRobotBatches:
 
     @property
     def observation_offsets(self) -> list[int]:
-        return list(range(1 - self.history, self.futures + 1))
+        return observation_offsets(self.history, self.futures)
 
     @property
     def devices(self) -> tuple[str, ...]:

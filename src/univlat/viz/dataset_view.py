@@ -10,13 +10,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from univlat.serve.schema import IMAGE as IMAGE_PREFIX  # the recording keys
+from univlat.serve.schema import TACTILE as TACTILE_PREFIX
 from univlat.tactile.layout import SkinLayout, jq_garment
 from univlat.viz.skin_view import SkinGrids, standing_body_points
 from univlat.viz.touch_log import TouchLog
 
 log = logging.getLogger(__name__)
-
-IMAGE_PREFIX, TACTILE_PREFIX = "observation.images.", "observation.tactile."
 
 
 def _names(feature: dict | None) -> list[str] | None:

@@ -12,14 +12,15 @@ from typing import Any
 
 import numpy as np
 
+from univlat.serve.schema import IMAGE as IMAGE_PREFIX
+from univlat.serve.schema import STATE, TACTILE_BASELINE
+from univlat.serve.schema import TACTILE as TACTILE_PREFIX
 from univlat.tactile.layout import SkinLayout
 from univlat.viz.skin_view import SkinGrids, body_points
 from univlat.viz.touch_log import TouchLog
 
 log = logging.getLogger(__name__)
 
-IMAGE_PREFIX, TACTILE_PREFIX, STATE = "observation.images.", "observation.tactile.", \
-    "observation.state"
 
 
 def episode_sink(sink: dict[str, Any], seed: int, many: bool) -> dict[str, Any]:
@@ -126,6 +127,7 @@ class DeployViz:
         self.layout, self.deadband = layout, deadband
         self.log = TouchLog.open(layout, views, name=name,
                                  body=standing_body_points(layout), **sink)
+        self.grids = SkinGrids(layout, deadband)
         self._frame, self._t = 0, 0.0
         self.dropped = 0
         self._queue: queue.Queue = queue.Queue(maxsize=self.QUEUE)
@@ -180,7 +182,7 @@ class DeployViz:
         devices = self.layout.device_names
         if all(TACTILE_PREFIX + d in obs for d in devices):
             newest = {d: np.asarray(obs[TACTILE_PREFIX + d])[-1] for d in devices}
-            base = {d: np.asarray(obs.get(f"observation.tactile_baseline.{d}",
-                                          np.zeros_like(newest[d])), np.float32)
-                    for d in devices}
-            self.log.skin(SkinGrids(self.layout, self.deadband, baseline=base).step(newest))
+            self.grids.baseline = {d: np.asarray(obs.get(TACTILE_BASELINE + d,
+                                                         np.zeros_like(newest[d])), np.float32)
+                                   for d in devices}
+            self.log.skin(self.grids.step(newest))

@@ -193,8 +193,6 @@ def _gather(per_region: list[np.ndarray], region: np.ndarray, index: np.ndarray)
 
 def body_points(env) -> BodyPoints:
     """Where each taxel of a `G1SkinEnv` is now, and its links (pelvis and below it)."""
-    import mujoco
-
     m, d = env.model, env.data
     names = [r.name for r in env.layout.regions]
     points, regions, cells = [], [], []
@@ -210,7 +208,6 @@ def body_points(env) -> BodyPoints:
         if m.body_parentid[b] in robot:
             robot.add(b)
     bones = [(d.xpos[m.body_parentid[b]], d.xpos[b]) for b in sorted(robot - {root})]
-    del mujoco
     return BodyPoints(np.concatenate(points).astype(np.float32), np.concatenate(regions),
                       np.concatenate(cells), np.asarray(bones, np.float32))
 

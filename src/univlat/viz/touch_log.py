@@ -63,7 +63,7 @@ class TouchLog:
              save: str | Path | None = None, connect: str | None = None, spawn: bool = False,
              **kwargs: Any) -> TouchLog:
         rr = require_rerun()
-        rec = rr.RecordingStream(APP_ID, recording_id=None)
+        rec = rr.RecordingStream(APP_ID)
         rec.send_recording_name(name)
         log_ = cls(rec, layout, views, **kwargs)
         blueprint = log_.blueprint()
