@@ -151,6 +151,24 @@ def test_backtap_late_reaction_fails_on_contact_window():
     assert all("release@" in r.reason or "contact@" in r.reason for r in results)
 
 
+def test_backtap_with_no_press_judges_standing_still():
+    """A rollout shorter than the first press (a shortened task) has an empty script: standing
+    still passes and walking fails, instead of the check raising on the empty schedule."""
+    from univlat.sim.tasks.backtap import BackTapWalking
+
+    class ShortBackTap(BackTapWalking):
+        duration_s = 3.5  # every first press starts at 1.5-4 s and lasts >= 3 s: none fits
+
+    env = G1SkinEnv(ShortBackTap(), SimSettings(camera=False, skin=False))
+    stand = trivial_controllers()["stand"]
+    result = run_episode(env, stand, 3).result
+    assert env.task.params["windows"] == []
+    assert result.success, result.reason
+    assert result.metrics["touches"] == 0.0
+    walk = run_episode(env, trivial_controllers()["walk"], 3).result
+    assert not walk.success and "still_before_contact" in walk.reason
+
+
 def test_record_writes_a_valid_dataset_and_nothing_on_failure(tmp_path, monkeypatch):
     from univlat.data.lerobot import DatasetError, LeRobotDataset
     from univlat.data.report import validate_dataset

@@ -100,9 +100,10 @@ class BackTapWalking(Task):
         first = windows[0][0] if windows else self.duration_s
         still = speed[t < first]
         checks["still_before_contact"] = bool(still.size == 0 or still.mean() < 0.05)
+        # each press, then the release up to the next press (or the rollout's end)
+        next_press = [a for a, _ in windows[1:]] + [float(t[-1])] if windows else []
         edges = [(a, b, True) for a, b in windows]
-        for (_, b), nxt in zip(windows, [*windows[1:], None], strict=True):
-            edges.append((b, nxt[0] if nxt else float(t[-1]), False))
+        edges += [(b, nxt, False) for (_, b), nxt in zip(windows, next_press, strict=True)]
         for a, b, contact in sorted(edges):
             sel = (t >= a + 1.0) & (t < b)
             if sel.sum() < 10:
