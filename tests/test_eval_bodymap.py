@@ -3,6 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from univlat.data.rollout_trace import write_rollout
 from univlat.eval.bodymap import (
     BACK_DX,
     body_map_from_dataset,
@@ -13,7 +14,7 @@ from univlat.eval.bodymap import (
     region_means,
     render_body_map,
 )
-from univlat.eval.contact import new_figure, write_rollout
+from univlat.eval.contact import new_figure
 from univlat.tactile.layout import jq_garment
 
 LAYOUT = jq_garment()

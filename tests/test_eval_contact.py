@@ -5,17 +5,16 @@ import json
 import numpy as np
 import pytest
 
+from univlat.data.rollout_trace import read_rollout, write_rollout
 from univlat.eval.contact import (
     ContactTrace,
     arm_response,
     dataset_events,
     plot_contact_dynamics,
-    read_rollout,
     summarise,
     trace_from_dataset,
     trace_from_frames,
     trace_from_rollout,
-    write_rollout,
 )
 
 EVENTS = [[1.0, "handover"], [2.0, "place:bowl"], [3.0, "place:box"], [4.5, "remove"]]

@@ -8,7 +8,7 @@ import numpy as np
 from PIL import Image
 
 from univlat.cli import main
-from univlat.eval.contact import write_rollout
+from univlat.data.rollout_trace import write_rollout
 
 
 def _trace(path, seed: int, loaded: bool):

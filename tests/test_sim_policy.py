@@ -66,7 +66,7 @@ def test_evaluate_writes_summary_log_and_strip(tmp_path):
 
 
 def test_evaluate_explicit_seeds_callback_traces_and_validity_counts(tmp_path):
-    from univlat.eval.contact import read_rollout
+    from univlat.data.rollout_trace import read_rollout
     from univlat.sim.evaluate import EvalSettings, evaluate
 
     ckpt = write_tiny_checkpoint(tmp_path / "ck", "univlat")

@@ -27,15 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from univlat.eval.contact import (
-    Event,
-    event_label,
-    new_figure,
-    normalise_events,
-    read_dataset_episode,
-    read_rollout,
-    save_figure,
-)
+from univlat.data.rollout_trace import Event, normalise_events, read_rollout
+from univlat.eval.contact import event_label, new_figure, read_dataset_episode, save_figure
 from univlat.tactile.layout import Region, SkinLayout, jq_garment
 from univlat.tactile.preprocess import (
     TactilePreprocessor,

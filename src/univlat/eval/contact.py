@@ -6,17 +6,8 @@
 deadband against sensor noise; negative deviations contribute 0 through the max. y is an average
 response in ADC units (arbitrary units), not a force.
 
-Rollout trace files (`.npz`, written by the closed-loop evaluator, one per episode):
-
-    time              (T,) float64   seconds of each skin frame (the 100 Hz stream)
-    tactile.<device>  (T, C) uint8   raw counts of each recorded device (at least `right_arm`)
-    events            0-d str        optional: JSON [[t, name], ...], e.g. "handover",
-                                     "place:<kind>", "remove" (Basket Loading's task events)
-    label             0-d str        optional: what to call the rollout in a legend
-    task              0-d str        optional: the simulator task it was rolled out on
-
-`write_rollout` writes this format and `read_rollout` reads it; `trace_from_rollout` turns one
-into a `ContactTrace`.
+Rollout trace files (`.npz`, one per episode) are in the format of `univlat.data.rollout_trace`;
+`trace_from_rollout` turns one into a `ContactTrace`.
 """
 
 from __future__ import annotations
@@ -30,12 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from univlat.data.rollout_trace import Event, Recording, normalise_events, read_rollout
 from univlat.tactile.preprocess import estimate_baseline
 
 log = logging.getLogger(__name__)
 
-Event = tuple[float, str]
-TACTILE_PREFIX = "tactile."  # rollout npz keys
 DATASET_PREFIX = "observation.tactile."  # LeRobot dataset keys
 WINDOW_S = 2.0  # summarise: mean over this long after each placement
 
@@ -94,16 +84,6 @@ def _matches(event: str, name: str) -> bool:
     return event == name or event.split(":", 1)[0] == name
 
 
-def normalise_events(events: Iterable) -> list[Event]:
-    """[[t, name], ...] (JSON) or [(t, name), ...] -> sorted [(float, str), ...]."""
-    out = []
-    for e in events or ():
-        if len(e) != 2:
-            raise ValueError(f"event {e!r}: expected (time, name)")
-        out.append((float(e[0]), str(e[1])))
-    return sorted(out, key=lambda e: e[0])
-
-
 def trace_from_frames(frames: dict[str, np.ndarray], times: np.ndarray, device: str = "right_arm",
                       baseline_frames: int = 10, events: Iterable = (), label: str = "",
                       deadband: float = 2.0) -> ContactTrace:
@@ -121,56 +101,6 @@ def trace_from_frames(frames: dict[str, np.ndarray], times: np.ndarray, device: 
 
 
 # ---------------------------------------------------------------------------------- recordings
-@dataclass
-class Recording:
-    """Raw skin frames of one episode: what both the trace and the body map are drawn from."""
-
-    label: str
-    time: np.ndarray  # (T,) s
-    frames: dict[str, np.ndarray]  # device -> (T, C) uint8
-    events: list[Event]
-
-
-def write_rollout(path: str | Path, time: np.ndarray, frames: dict[str, np.ndarray],
-                  events: Iterable = (), label: str = "", task: str = "") -> Path:
-    """Write a rollout trace file in the format of the module docstring (atomically)."""
-    path = Path(path)
-    arrays: dict[str, np.ndarray] = {"time": np.asarray(time, dtype=np.float64)}
-    for dev, raw in frames.items():
-        arrays[TACTILE_PREFIX + dev] = np.asarray(raw, dtype=np.uint8)
-    arrays["events"] = np.asarray(json.dumps([[t, n] for t, n in normalise_events(events)]))
-    if label:
-        arrays["label"] = np.asarray(label)
-    if task:
-        arrays["task"] = np.asarray(task)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
-    return path
-
-
-def read_rollout(npz_path: str | Path) -> Recording:
-    """Read a rollout trace file; the label defaults to the file name."""
-    path = Path(npz_path)
-    with np.load(path, allow_pickle=False) as data:
-        if "time" not in data.files:
-            raise KeyError(f"{path}: no 'time' array; keys are {sorted(data.files)}")
-        frames = {k[len(TACTILE_PREFIX):]: data[k] for k in data.files
-                  if k.startswith(TACTILE_PREFIX)}
-        if not frames:
-            raise KeyError(f"{path}: no '{TACTILE_PREFIX}<device>' arrays; keys are "
-                           f"{sorted(data.files)}")
-        events = json.loads(str(data["events"])) if "events" in data.files else []
-        label = str(data["label"]) if "label" in data.files else path.stem
-        time = data["time"].astype(np.float64)
-    for dev, raw in frames.items():
-        if raw.ndim != 2 or len(raw) != len(time):
-            raise ValueError(f"{path}: '{TACTILE_PREFIX}{dev}' expected shape ({len(time)}, C), "
-                             f"got {raw.shape}")
-    return Recording(label, time, frames, normalise_events(events))
-
-
 #: the skin device whose response tells a task's contact story (the paper plots the right
 #: sleeve for Basket Loading; Back-Tap's touches land on the back)
 CONTACT_DEVICES = {"backtap": "torso"}

@@ -74,8 +74,8 @@ def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
 
 
 def body_maps(records: list[dict[str, Any]], out: Path) -> list[Path]:
+    from univlat.data.rollout_trace import read_rollout
     from univlat.eval.bodymap import body_map_strip
-    from univlat.eval.contact import read_rollout
     from univlat.tactile.layout import jq_garment
 
     maps = []

@@ -8,7 +8,6 @@ copy on the CPU with a single intra-op thread, so two workers use two cores with
 
 from __future__ import annotations
 
-import io
 import json
 import logging
 import os
@@ -22,6 +21,8 @@ from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
+
+from univlat.data.rollout_trace import write_rollout
 
 log = logging.getLogger(__name__)
 BUILTIN = ("expert", "expert-chunked", "expert-dart", "stand", "walk", "random")
@@ -131,26 +132,13 @@ def _traced(seed: int, s: EvalSettings) -> bool:
 
 
 def write_trace(path: Path, env: Any, events: list[list], states: np.ndarray | None = None,
-                base_poses: np.ndarray | None = None) -> Path:
-    """The rollout's raw skin stream (100 Hz) and task events, for contact-dynamics plots and
-    body maps: keys time (T,), tactile.<device> (T, C) uint8, events (JSON [[t, name]...]),
-    task (its name); with them, per 50 Hz control step the proprio the policy saw, state
-    (S, 46), and the true base pose, base_pose (S, 3), for `univlat sim drift`."""
-    arrays = {"time": np.asarray(env.skin_times, np.float64), "events": json.dumps(events),
-              "task": env.task.name}
-    if states is not None:
-        arrays["state"] = states
-    if base_poses is not None:
-        arrays["base_pose"] = base_poses
-    for dev in env.skin_frames[0]:
-        arrays[f"tactile.{dev}"] = np.stack([f[dev] for f in env.skin_frames])
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, path)
-    return path
+                 base_poses: np.ndarray | None = None) -> Path:
+    """The rollout's raw skin stream (100 Hz), task events and, per control step, the proprio
+    the policy saw and the true base pose: a `univlat.data.rollout_trace` file for the
+    contact-dynamics plots, body maps and `univlat sim drift`."""
+    frames = {dev: np.stack([f[dev] for f in env.skin_frames]) for dev in env.skin_frames[0]}
+    return write_rollout(path, env.skin_times, frames, events, task=env.task.name,
+                         extra={"state": states, "base_pose": base_poses})
 
 
 def save_strip(snapshots: list[np.ndarray], path: Path, notes: list[dict[str, Any]],
