@@ -250,3 +250,26 @@ def test_windows_over_mapped_columns_equal_windows_over_held_ones(recorded, tmp_
         x, y = a[i], b[i]
         for key in ("state", "tactile", "action", "tactile_future", "state_future"):
             assert torch.equal(x[key], y[key]), (i, key)
+
+
+def test_views_of_two_sizes_are_refused_by_name(recorded, monkeypatch):
+    """Training stacks the cameras into one array: a dataset whose right view is smaller than
+    its left must say so (episode, each view's size), not fail inside numpy."""
+    from univlat.data.lerobot import DatasetError, LeRobotDataset
+    from univlat.data.lerobot_source import EpisodeFrames
+
+    root, _ = recorded
+    handle = EpisodeFrames(str(root), 1, ("observation.images.ego_view_left",
+                                          "observation.images.ego_view_right"))
+    real = LeRobotDataset.video_frames
+
+    def right_view_cropped(self, episode, key, start, stop):
+        frames = real(self, episode, key, start, stop)
+        return frames[:, :-4] if key.endswith("right") else frames
+
+    monkeypatch.setattr(LeRobotDataset, "video_frames", right_view_cropped)
+    with pytest.raises(DatasetError, match=r"episode 1: camera views differ in size .*"
+                                           r"ego_view_right': \(\d+, \d+, 3\)"):
+        handle.segment(0, 5)
+    monkeypatch.setattr(LeRobotDataset, "video_frames", real)
+    assert handle.segment(0, 5).shape[:2] == (5, 2)  # the same views, one size: stacked
