@@ -19,6 +19,7 @@ def fake_pipeline(monkeypatch, tmp_path):
 
     def record(data, task, demos, workers, progress, seed=0, dart_noise=0.0):
         calls["record"] += 1
+        calls.setdefault("dart", {})[task] = dart_noise
         return data
 
     def inputs(paths, cfg, layout, encoder, **kw):
@@ -174,6 +175,37 @@ def test_cells_run_in_their_order_and_each_task_trains_its_own_length(fake_pipel
     assert [r.split("/")[2] for r in trained[:8]] == ["backtap"] * 4 + ["basket"] * 4
     assert all(r.endswith("seed43") for r in trained[8:12])
     assert [n for v, n in steps if v == "univlat"] == [3600, 7200, 3600]
+
+
+def test_sweeping_is_recorded_with_dart_in_the_medium_and_full_profiles(fake_pipeline, tmp_path):
+    """Sweeping's demonstrations carry recovery labels (BENCHMARKS.md, "Why Sweeping fails at
+    the medium scale"); the other tasks' plain ones; --dart-noise sets every task's."""
+    for make in (E.ExperimentSettings.medium, E.ExperimentSettings.full):
+        s = make()
+        assert s.dart_for("sweeping") == 0.02
+        assert {t: s.dart_for(t) for t in E.ALL_TASKS if t != "sweeping"} == dict.fromkeys(
+            (t for t in E.ALL_TASKS if t != "sweeping"), 0.0)
+    assert E.ExperimentSettings.quick().dart_for("sweeping") == 0.0
+    every = E.ExperimentSettings.medium(dart_noise=0.01, task_dart={})
+    assert {every.dart_for(t) for t in E.ALL_TASKS} == {0.01}
+    s = E.ExperimentSettings.medium(tasks=("backtap", "sweeping"), episodes=1, out_dir=tmp_path,
+                                    progress=False, traces=False)
+    s.cells = tuple(c for c in s.cells if c.variant == "no_tactile" and c.seed == 42)
+    E.run_experiment(s)
+    assert fake_pipeline["dart"] == {"backtap": 0.0, "sweeping": 0.02}
+
+
+def test_dart_noise_on_the_command_line_is_every_tasks():
+    import argparse
+
+    from univlat.cli_eval import add_eval_commands, experiment_settings
+
+    parser = argparse.ArgumentParser()
+    add_eval_commands(parser.add_subparsers(), ("no_tactile", "univlat"))
+    plain = experiment_settings(parser.parse_args(["experiment", "--profile", "medium"]))
+    assert plain.dart_for("sweeping") == 0.02 and plain.dart_for("basket") == 0.0
+    args = parser.parse_args(["experiment", "--profile", "medium", "--dart-noise", "0.01"])
+    assert {experiment_settings(args).dart_for(t) for t in E.ALL_TASKS} == {0.01}
 
 
 def test_stage_timings_survive_a_resume(fake_pipeline, tmp_path):

@@ -7,9 +7,9 @@ import json
 from pathlib import Path
 
 
-def cmd_experiment(args: argparse.Namespace) -> int:
-    from univlat.eval.experiment import ExperimentSettings, run_experiment
-    from univlat.eval.report import write_report
+def experiment_settings(args: argparse.Namespace):
+    """The settings `univlat experiment` runs: the profile's, with what the flags override."""
+    from univlat.eval.experiment import ExperimentSettings
 
     kw = {"out_dir": Path(args.out), "workers": args.workers, "progress": not args.quiet,
           "traces": not args.no_traces}
@@ -18,6 +18,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             kw[key] = getattr(args, key)
     if args.steps is not None:
         kw["task_steps"] = {}  # --steps is every task's length
+    if args.dart_noise is not None:
+        kw["task_dart"] = {}  # --dart-noise is every task's recording
     if args.base:
         kw["bases"] = tuple(Path(p) for p in args.base)
         kw["embodiment"] = args.embodiment
@@ -38,6 +40,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                              f"{args.profile} profile runs its own matrix")
         make = ExperimentSettings.full if args.profile == "full" else ExperimentSettings.medium
         s = make(**matrix, **kw)
+    return s
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from univlat.eval.experiment import run_experiment
+    from univlat.eval.report import write_report
+
+    s = experiment_settings(args)
     results = run_experiment(s)
     print(f"timings (s): {json.dumps(s.timings)}")
     datasets = sorted(p for p in (s.out_dir / "data").glob("*") if p.is_dir())
@@ -126,8 +136,9 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     e.add_argument("--record-seed", type=bounded_int(0), default=None,
                    help="first expert seed of the recorded demonstrations (default 0)")
     e.add_argument("--dart-noise", type=finite_float(0.0), default=None, metavar="SIGMA",
-                   help="record DART recovery demonstrations: noise of this std (command "
-                   "units) in what the expert executes, its clean decision recorded (default 0)")
+                   help="record DART recovery demonstrations for every task: noise of this std "
+                   "(command units) in what the expert executes, its clean decision recorded "
+                   "(default: 0, but Table Sweeping 0.02 in the medium and full profiles)")
     e.add_argument("--workers", type=bounded_int(1), default=2, help="parallel rollout processes")
     e.add_argument("--no-traces", action="store_true", help="do not keep per-rollout skin "
                    "traces (no contact-dynamics plots or body maps)")

@@ -39,6 +39,12 @@ log = logging.getLogger(__name__)
 ALL_TASKS = ("backtap", "sweeping", "basket", "hugging", "cleanup")
 
 
+#: DART noise of Table Sweeping's recordings in the medium and full profiles: its policies,
+#: trained on the plain expert, lift off or press too hard once a hair off its demonstrations
+#: and never recover (0/10 every variant); 0.02 is what its expert still succeeds under
+SWEEPING_DART = {"sweeping": 0.02}
+
+
 @dataclass(frozen=True)
 class Cell:
     task: str
@@ -69,11 +75,17 @@ class ExperimentSettings:
     trace_episodes: int | None = None  # with traces: only the first N rollouts per cell
     record_seed: int = 0  # first expert episode seed of the demonstrations
     dart_noise: float = 0.0  # DART noise std of the recording (0: the plain expert)
+    # per-task DART noise where it differs from `dart_noise`: Table Sweeping's demonstrations
+    # need recovery labels (BENCHMARKS.md, "Why Sweeping fails at the medium scale")
+    task_dart: dict[str, float] = field(default_factory=dict)
     progress: bool = True
     timings: dict[str, float] = field(default_factory=dict)
 
     def steps_for(self, task: str) -> int:
         return self.task_steps.get(task, self.steps)
+
+    def dart_for(self, task: str) -> float:
+        return self.task_dart.get(task, self.dart_noise)
 
     @classmethod
     def quick(cls, tasks=("backtap",), variants=("no_tactile", "tactile_no_pred", "univlat"),
@@ -89,13 +101,15 @@ class ExperimentSettings:
         Back-Tap and Sweeping (the spread), and the three ablations on Sweeping and Back-Tap:
         about six hours on 2 CPU cores, resumable at every stage. Ordered so that an
         interrupted run has the main table first: main cells, then the spread, then the
-        ablations. Back-Tap trains 3600 steps, the contact tasks 7200."""
+        ablations. Back-Tap trains 3600 steps, the contact tasks 7200; Sweeping's
+        demonstrations are DART recordings (`SWEEPING_DART`)."""
         cells = [Cell(t, v, s, episodes) for t in tasks for v in MAIN_VARIANTS for s in seeds]
         cells += [Cell(t, v, spread_seed, episodes) for t in spread_tasks if t in tasks
                   for v in MAIN_VARIANTS if spread_seed not in seeds]
         cells += [Cell(t, v, s, episodes) for t in ("sweeping", "backtap") if t in tasks
                   for v in ABLATION_VARIANTS if v not in MAIN_VARIANTS for s in seeds]
-        base = {"demos": 20, "steps": 7200, "task_steps": {"backtap": 3600}, "batch_size": 16}
+        base = {"demos": 20, "steps": 7200, "task_steps": {"backtap": 3600}, "batch_size": 16,
+                "task_dart": dict(SWEEPING_DART)}
         return cls(cells=tuple(cells), **{**base, **kw})
 
     @classmethod
@@ -107,7 +121,7 @@ class ExperimentSettings:
         if baseline:
             cells += [Cell(t, "diffusion_policy", s, ablation_episodes) for t in tasks
                       for s in seeds]
-        base = {"demos": 50, "steps": 10000, "batch_size": 32}
+        base = {"demos": 50, "steps": 10000, "batch_size": 32, "task_dart": dict(SWEEPING_DART)}
         return cls(cells=tuple(cells), **{**base, **kw})
 
 
@@ -185,7 +199,7 @@ def run_experiment(s: ExperimentSettings) -> ResultsLog:
         t0 = time.time()
         recorded = (s.out_dir / "data" / task / "meta" / "info.json").exists()
         data = record_or_reuse(s.out_dir / "data" / task, task, s.demos, s.workers, s.progress,
-                               s.record_seed, s.dart_noise)
+                               s.record_seed, s.dart_for(task))
         if not recorded:
             timings.add(f"{task}/record", time.time() - t0)
         inputs: dict[str, tuple] = {}  # per backbone kind: episodes + normaliser
