@@ -142,3 +142,17 @@ def test_a_recording_is_reused_only_with_the_same_dart_noise(tmp_path):
     check_recording(tmp_path, "sweeping", 12, 0, dart_noise=0.05)
     with pytest.raises(ValueError, match=r"DART noise sigma 0\.05, this run asks for 0\.0"):
         check_recording(tmp_path, "sweeping", 12, 0)
+
+
+def test_the_drift_figure_says_what_was_rolled_out(tmp_path):
+    import json
+
+    from univlat.cli_sim import drift_title
+
+    eval_dir = tmp_path / "eval" / "sweeping" / "univlat" / "seed42"
+    eval_dir.mkdir(parents=True)
+    assert drift_title(eval_dir) == "seed42: state drift"  # no summary: the folder's name
+    (eval_dir / "summary.json").write_text(json.dumps({
+        "task": "sweeping", "policy": "runs/x/runs/sweeping/univlat/seed42/checkpoint-0007200",
+        "episodes": 10, "successes": 3}))
+    assert drift_title(eval_dir) == "sweeping, univlat/seed42: state drift (3/10 successful)"

@@ -72,8 +72,21 @@ def cmd_drift(args: argparse.Namespace) -> int:
                        hold_s=args.hold)
     print(format_drift(rep))
     out = Path(args.out or Path(args.eval) / "drift.png")
-    print(f"figure: {plot_drift(rep, out, args.title or f'{Path(args.eval).name}: state drift')}")
+    print(f"figure: {plot_drift(rep, out, args.title or drift_title(Path(args.eval)))}")
     return 0
+
+
+def drift_title(eval_dir: Path) -> str:
+    """What was rolled out: the task, the checkpoint's run (variant/seed) and the success
+    count, from the evaluation's summary; the folder's name if it has none."""
+    try:
+        summary = json.loads((eval_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return f"{eval_dir.name}: state drift"
+    run = Path(str(summary.get("policy", ""))).parent
+    who = "/".join(run.parts[-2:]) if len(run.parts) >= 2 else str(summary.get("policy", ""))
+    return (f"{summary.get('task', '?')}, {who}: state drift "
+            f"({summary.get('successes', '?')}/{summary.get('episodes', '?')} successful)")
 
 
 def cmd_tasks(args: argparse.Namespace) -> int:
