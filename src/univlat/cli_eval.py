@@ -5,9 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from univlat.eval.experiment import ExperimentSettings
 
 
-def experiment_settings(args: argparse.Namespace):
+def experiment_settings(args: argparse.Namespace) -> ExperimentSettings:
     """The settings `univlat experiment` runs: the profile's, with what the flags override."""
     from univlat.eval.experiment import ExperimentSettings
 
