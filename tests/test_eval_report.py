@@ -90,3 +90,27 @@ def test_only_the_first_rollouts_of_a_cell_keep_traces():
     s = EvalSettings(traces=True, trace_first=2, seeds=(EVAL_SEED + 3, EVAL_SEED + 1))
     assert [_traced(seed, s) for seed in s.episode_seeds()] == [False, True]
     assert _traced(EVAL_SEED + 9, EvalSettings(traces=True))  # None: every rollout
+
+
+def test_the_figures_show_a_rollout_that_was_touched(tmp_path):
+    """A variant's body map and contact curve come from its lowest-numbered traced rollout
+    in which the skin was pressed; an untouched one (a policy that never reached the table)
+    only when no traced rollout was touched."""
+    from univlat.eval.report import _first_traces
+
+    rng = np.random.default_rng(1)
+
+    def trace(name, pressed):
+        arm = rng.integers(8, 12, (300, 256)).astype(np.uint8)
+        if pressed:
+            arm[150:250, :30] = 60
+        return write_rollout(tmp_path / name, np.arange(300) / 100,
+                             {"right_arm": arm, "torso": np.full((300, 112), 9, np.uint8)})
+
+    untouched, touched, later = trace("e0.npz", False), trace("e1.npz", True), trace("e2.npz", True)
+    rows = [{"task": "sweeping", "variant": "univlat", "episode": e, "trace": str(p)}
+            for e, p in ((100000, untouched), (100002, later), (100001, touched))]
+    rows += [{"task": "sweeping", "variant": "no_tactile", "episode": 100000,
+              "trace": str(untouched)}]
+    assert _first_traces(rows) == {("sweeping", "univlat"): touched,
+                                   ("sweeping", "no_tactile"): untouched}

@@ -26,6 +26,7 @@ import numpy as np
 Event = tuple[float, str]
 TACTILE_PREFIX = "tactile."  # rollout npz keys
 EXTRA_ARRAYS = ("state", "base_pose")  # the optional per-control-step arrays
+TOUCH_COUNTS = 20  # a taxel this far above its first reading counts as touched
 
 
 @dataclass
@@ -97,3 +98,13 @@ def read_rollout(npz_path: str | Path) -> Recording:
             raise ValueError(f"{path}: '{TACTILE_PREFIX}{dev}' expected shape ({len(time)}, C), "
                              f"got {raw.shape}")
     return Recording(label, time, frames, normalise_events(events))
+
+
+def was_touched(rec: Recording, counts: float = TOUCH_COUNTS, baseline_frames: int = 10) -> bool:
+    """Whether any taxel rose `counts` above its episode baseline (the mean of the first
+    `baseline_frames` frames) at some point: a rollout worth drawing a contact figure of."""
+    for raw in rec.frames.values():
+        base = np.asarray(raw[:baseline_frames], np.float32).mean(axis=0)
+        if (np.asarray(raw, np.float32) - base).max() > counts:
+            return True
+    return False

@@ -39,13 +39,18 @@ def _write(path: Path, text: str) -> Path:
 
 
 def _first_traces(records: list[dict[str, Any]]) -> dict[tuple[str, str], Path]:
-    """The lowest-episode rollout with a trace file, per (task, variant)."""
+    """Per (task, variant), the lowest-episode rollout with a trace file in which the skin was
+    pressed (the lowest-episode one if none was): a figure of an untouched skin says nothing."""
+    from univlat.data.rollout_trace import read_rollout, was_touched
+
     out: dict[tuple[str, str], Path] = {}
     for (task, variant), rows in group(records, "task", "variant").items():
         with_trace = sorted((r for r in rows if r.get("trace") and Path(r["trace"]).is_file()),
                             key=lambda r: r["episode"])
-        if with_trace:
-            out[(task, variant)] = Path(with_trace[0]["trace"])
+        if not with_trace:
+            continue
+        paths = [Path(r["trace"]) for r in with_trace]
+        out[(task, variant)] = next((p for p in paths if was_touched(read_rollout(p))), paths[0])
     return out
 
 

@@ -8,6 +8,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from univlat.data.rollout_trace import TOUCH_COUNTS
 from univlat.sim.decoder import (
     COMMAND_DIM,
     TOKEN_DIM,
@@ -135,7 +136,6 @@ class EpisodeRecord:
     base_poses: np.ndarray | None = None
 
 
-TOUCH_COUNTS = 20  # a taxel this far above its first reading counts as touched (a strip label)
 
 
 def touched_devices(env: G1SkinEnv) -> list[str]:
