@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from univlat.tactile.preprocess import estimate_baseline
+
 Event = tuple[float, str]
 TACTILE_PREFIX = "tactile."  # rollout npz keys
 EXTRA_ARRAYS = ("state", "base_pose")  # the optional per-control-step arrays
@@ -103,8 +105,5 @@ def read_rollout(npz_path: str | Path) -> Recording:
 def was_touched(rec: Recording, counts: float = TOUCH_COUNTS, baseline_frames: int = 10) -> bool:
     """Whether any taxel rose `counts` above its episode baseline (the mean of the first
     `baseline_frames` frames) at some point: a rollout worth drawing a contact figure of."""
-    for raw in rec.frames.values():
-        base = np.asarray(raw[:baseline_frames], np.float32).mean(axis=0)
-        if (np.asarray(raw, np.float32) - base).max() > counts:
-            return True
-    return False
+    return any((np.asarray(raw, np.float32) - estimate_baseline(raw, baseline_frames)).max()
+               > counts for raw in rec.frames.values())

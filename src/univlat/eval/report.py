@@ -54,13 +54,12 @@ def _first_traces(records: list[dict[str, Any]]) -> dict[tuple[str, str], Path]:
     return out
 
 
-def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
-    """y(t) of one rollout per variant for each task with traces, on the task's contact device
-    (the paper's figure for Basket Loading, aligned to the handover; Back-Tap's torso with its
-    presses and releases marked)."""
+def contact_figures(traces: dict[tuple[str, str], Path], out: Path) -> list[Path]:
+    """y(t) of one rollout per variant (`_first_traces`) for each task, on the task's contact
+    device (the paper's figure for Basket Loading, aligned to the handover; Back-Tap's torso
+    with its presses and releases marked)."""
     from univlat.eval.contact import contact_device, plot_contact_dynamics, trace_from_rollout
 
-    traces = _first_traces(records)
     figures = []
     for task in dict.fromkeys(t for t, _ in traces):
         curves = []
@@ -78,14 +77,15 @@ def contact_figures(records: list[dict[str, Any]], out: Path) -> list[Path]:
     return figures
 
 
-def body_maps(records: list[dict[str, Any]], out: Path) -> list[Path]:
+def body_maps(records: list[dict[str, Any]], traces: dict[tuple[str, str], Path],
+              out: Path) -> list[Path]:
     from univlat.data.rollout_trace import read_rollout
     from univlat.eval.bodymap import body_map_strip
     from univlat.tactile.layout import jq_garment
 
     maps = []
     episodes = {(r["task"], r["variant"], r.get("trace")): r["episode"] for r in records}
-    for (task, variant), path in _first_traces(records).items():
+    for (task, variant), path in traces.items():
         rec = read_rollout(path)
         title = (f"{TASK_TITLES.get(task, task)}: {VARIANT_TITLES.get(variant, variant)}, "
                  f"episode {episodes.get((task, variant, str(path)), '?')}")
@@ -142,10 +142,11 @@ def write_report(results: Sequence[str | Path], out_dir: str | Path,
         made = [success_bars(records, out / "success.png")]
         if len(backbones) > 1:
             made.append(cross_backbone_bars(records, out / "cross_backbone.png"))
-        made += contact_figures(records, out)
-        made += body_maps(records, out)
+        traces = _first_traces(records)  # reads the traces: once for both kinds of figure
+        made += contact_figures(traces, out)
+        made += body_maps(records, traces, out)
         parts += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in made] + [""]
-        if not _first_traces(records):
+        if not traces:
             parts += ["No rollout in these results kept its skin trace (they were run with "
                       "`--no-traces`, or by an older `univlat bench`), so there are no "
                       "contact-dynamics plots or body maps; rerun the rollouts with traces to "
