@@ -152,7 +152,7 @@ def test_medium_profile_is_all_tasks_with_a_spread_and_the_ablations():
     spread = [c for c in s.cells if c.seed == 43]
     abl = [c for c in s.cells if c.variant not in E.MAIN_VARIANTS]
     assert len(main) == 5 * 4 and {c.task for c in main} == set(E.ALL_TASKS)
-    assert {c.task for c in spread} == {"backtap", "sweeping"} and len(spread) == 2 * 4
+    assert {c.task for c in spread} == {"backtap", "basket"} and len(spread) == 2 * 4
     assert {c.task for c in abl} == {"sweeping", "backtap"} and len(abl) == 2 * 3
     assert len(s.cells) == 34 and all(c.episodes == 10 for c in s.cells)
     assert (s.demos, s.batch_size) == (20, 16)
@@ -173,8 +173,10 @@ def test_cells_run_in_their_order_and_each_task_trains_its_own_length(fake_pipel
     trained = [run.split(str(tmp_path))[1] for run in fake_pipeline["train"]]
     # the main cells of both tasks come first, then the spread, then the ablations
     assert [r.split("/")[2] for r in trained[:8]] == ["backtap"] * 4 + ["basket"] * 4
-    assert all(r.endswith("seed43") for r in trained[8:12])
-    assert [n for v, n in steps if v == "univlat"] == [3600, 7200, 3600]
+    assert all(r.endswith("seed43") for r in trained[8:16])
+    assert [r.split("/")[2] for r in trained[8:16]] == ["backtap"] * 4 + ["basket"] * 4
+    assert not any(r.endswith("seed43") for r in trained[16:])  # Back-Tap's ablations
+    assert [n for v, n in steps if v == "univlat"] == [3600, 7200, 3600, 7200]
 
 
 def test_sweeping_is_recorded_with_dart_in_the_medium_and_full_profiles(fake_pipeline, tmp_path):
