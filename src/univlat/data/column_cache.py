@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from univlat.data.cache_files import remove_stale_temporaries, temporary_path
+
 COLUMNS_VERSION = 1
 
 
@@ -37,6 +39,8 @@ class ColumnCache:
     def __init__(self, root: str | Path | None, settings: str) -> None:
         self.root = None if root is None else Path(root)
         self.settings = settings
+        if self.root is not None:
+            remove_stale_temporaries(self.root)
 
     def path(self, source: str, scale: np.ndarray | None) -> Path | None:
         if self.root is None or not source:
@@ -107,6 +111,4 @@ class ColumnCache:
                                    else np.asarray(scale).tolist(), "warnings": warnings}))
         os.replace(tmp, path)
 
-    @staticmethod
-    def _tmp(path: Path) -> Path:
-        return path.with_name(f"{path.stem}.tmp{os.getpid()}{path.suffix}")
+    _tmp = staticmethod(temporary_path)

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from univlat.data.cache_files import remove_stale_temporaries, temporary_path
 from univlat.data.episodes import Episode
 from univlat.data.image_transforms import ViewTransform
 from univlat.data.streaming import TransformedFrames, transform_views
@@ -105,6 +106,8 @@ def cache_visual_features(episodes: Sequence[Episode],
     bar = tqdm(total=sum(len(e) for e in todo), desc="encoding frames", unit="frame",
                disable=not progress)
     hits = 0
+    if cache_dir is not None:
+        remove_stale_temporaries(Path(cache_dir))
     for ep in todo:
         path = None
         if cache_dir is not None and ep.source:
@@ -174,6 +177,6 @@ def _write_cached(path: Path | None, arr: np.ndarray) -> None:
     if path is None:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}.npy")
+    tmp = temporary_path(path)
     np.save(tmp, arr)
     os.replace(tmp, path)
