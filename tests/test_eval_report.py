@@ -52,6 +52,15 @@ def test_report_from_a_results_file(tmp_path, capsys):
         img = Image.open(out / name)
         assert img.size[0] > 200 and img.size[1] > 100, name
     assert "success.png" in capsys.readouterr().out
+    assert "Training-seed spread" not in text  # one training seed per cell
+
+    rows += [{**r, "seed": 43, "success": r["episode"] < 100005} for r in rows
+             if r["task"] == "basket" and r["variant"] == "univlat"]
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    text = (out / "report.md").read_text() if main(
+        ["report", str(results), "--out", str(out), "--no-figures"]) == 0 else ""
+    assert "## Training-seed spread" in text
+    assert "| Basket Loading | Uni-VLaT | 8/10 | 5/10 | 65 % (13/20) [43-82] | 30 pts |" in text
 
 
 def test_a_report_without_traces_says_why_and_back_tap_gets_its_contact_plot(tmp_path):

@@ -8,7 +8,13 @@ import pytest
 
 from univlat.eval.results import ResultsLog, read_results
 from univlat.eval.stats import format_rate, stage_score, wilson_interval
-from univlat.eval.tables import ablation_table, stage_table, success_table, validity_table
+from univlat.eval.tables import (
+    ablation_table,
+    seed_table,
+    stage_table,
+    success_table,
+    validity_table,
+)
 
 
 @pytest.mark.parametrize(("k", "n", "lo", "hi"), [
@@ -94,3 +100,29 @@ def test_results_log_appends_dedups_and_tolerates_a_torn_last_line(tmp_path):
     bad.write_text("not json\n" + json.dumps(records()[0]) + "\n")
     with pytest.raises(ValueError, match=r"bad\.jsonl:1: not JSON"):
         read_results(bad)
+
+
+def _cell(task: str, variant: str, seed: int, k: int, n: int = 10) -> list[dict]:
+    return [{"task": task, "variant": variant, "seed": seed, "episode": 100000 + i,
+             "success": i < k} for i in range(n)]
+
+
+def test_seed_table_shows_each_training_seed_and_the_spread():
+    recs = (_cell("basket", "univlat", 42, 2) + _cell("basket", "univlat", 43, 7)
+            + _cell("backtap", "univlat", 42, 10) + _cell("backtap", "univlat", 43, 10)
+            + _cell("hugging", "univlat", 42, 1))  # one seed: not in the table
+    lines = seed_table(recs).splitlines()
+    assert lines[0] == "| Task | Variant | seed 42 | seed 43 | pooled | spread |"
+    assert lines[2] == ("| Back-Tap Walking | Uni-VLaT | 10/10 | 10/10 | 100 % (20/20) [84-100] "
+                        "| 0 pts |")
+    assert lines[3].startswith("| Basket Loading | Uni-VLaT | 2/10 | 7/10 | 45 % (9/20)")
+    assert lines[3].endswith("| 50 pts |") and len(lines) == 4
+    assert seed_table(_cell("basket", "univlat", 42, 2)) == ""
+
+
+def test_ablation_table_compares_full_univlat_on_the_ablations_seeds_only():
+    recs = (_cell("backtap", "univlat", 42, 6) + _cell("backtap", "univlat", 43, 10)
+            + _cell("backtap", "delta_targets", 42, 5))
+    abl = ablation_table(recs, tasks=("backtap",))
+    assert "| **Full Uni-VLaT** | 60 % (6/10)" in abl  # not 16/20 pooled with seed 43
+    assert "| Delta Prediction Targets | 50 % (5/10)" in abl

@@ -23,6 +23,7 @@ from univlat.eval.tables import (
     VARIANT_TITLES,
     ablation_table,
     group,
+    seed_table,
     stage_table,
     success_table,
     validity_table,
@@ -120,6 +121,11 @@ def write_report(results: Sequence[str | Path], out_dir: str | Path,
             if cols:
                 parts += [f"## Success rates ({b} backbone)", "", success_table(recs, cols),
                           ""]
+    spread = seed_table(records)
+    if spread:
+        parts += ["## Training-seed spread", "",
+                  "The tables above pool a cell's training seeds; here each seed apart, and "
+                  "the spread between its best and worst seed.", "", spread, ""]
     if variants & (set(ABLATION_VARIANTS) - {"univlat"}):
         parts += ["## Ablations", "", ablation_table(records), ""]
     stages = stage_table(records)

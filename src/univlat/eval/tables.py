@@ -3,7 +3,10 @@
 - `success_table`: task x variant, then Avg. and Avg. w/o Back-Tap (the mean of per-task rates,
   as the paper averages; the interval is Wilson's on the pooled rollouts, which is the interval
   of that mean when every task has the same number of rollouts);
-- `ablation_table`: variant x (Sweeping, Back-Tap, Avg.);
+- `ablation_table`: variant x (Sweeping, Back-Tap, Avg.), Full Uni-VLaT on the ablations'
+  training seeds only, so that every row compares the same draws;
+- `seed_table`: each task x variant trained on more than one seed, per seed and pooled (the
+  other tables pool a cell's seeds; this one shows their spread);
 - `stage_table`: Composed Cleanup's S_stage per variant, with each stage's completion rate;
 - `validity_table`: success next to the share of predicted chunks that failed the deployment
   validity check (how the paper reports its from-scratch Diffusion Policy).
@@ -86,7 +89,9 @@ def success_table(records: list[dict[str, Any]], variants: Iterable[str] | None 
 
 def ablation_table(records: list[dict[str, Any]], tasks: tuple[str, ...] = ("sweeping",
                                                                            "backtap")) -> str:
-    by = group(records, "task", "variant")
+    seeds = {r["seed"] for r in records if r["variant"] in ABLATION_VARIANTS
+             and r["variant"] != "univlat" and r["task"] in tasks}
+    by = group([r for r in records if not seeds or r["seed"] in seeds], "task", "variant")
     variants = [v for v in ABLATION_VARIANTS if any((t, v) in by for t in tasks)]
     heads = [TASK_TITLES.get(t, t).split()[-1] if t == "sweeping" else "Back-Tap"
              for t in tasks]
@@ -97,6 +102,34 @@ def ablation_table(records: list[dict[str, Any]], tasks: tuple[str, ...] = ("swe
         avg = _average_cell([counts(by[(t, v)]) for t in tasks if (t, v) in by])
         name = "**Full Uni-VLaT**" if v == "univlat" else VARIANT_TITLES.get(v, v)
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {avg} |")
+    return "\n".join(lines)
+
+
+def seed_table(records: list[dict[str, Any]]) -> str:
+    """Rows: the task x variant cells trained on two or more seeds; columns: each training
+    seed's rate, the pooled rate, and the spread (highest minus lowest seed's rate)."""
+    by = group(records, "task", "variant", "seed")
+    cells: dict[tuple[str, str], dict[int, list[dict]]] = defaultdict(dict)
+    for (t, v, s), rows in by.items():
+        cells[(t, v)][s] = rows
+    multi = {k: per_seed for k, per_seed in cells.items() if len(per_seed) > 1}
+    if not multi:
+        return ""
+    seeds = sorted({s for per_seed in multi.values() for s in per_seed})
+    lines = ["| Task | Variant | " + " | ".join(f"seed {s}" for s in seeds)
+             + " | pooled | spread |", "|---|---|" + "---:|" * (len(seeds) + 2)]
+    order = {t: i for i, t in enumerate(TASK_ORDER)}
+    for t, v in sorted(multi, key=lambda k: (order.get(k[0], 99), VARIANT_ORDER.index(k[1])
+                                             if k[1] in VARIANT_ORDER else 99, k[1])):
+        per_seed = multi[(t, v)]
+        rates = [counts(rows) for rows in per_seed.values()]
+        share = [k / n for k, n in rates]
+        cols = [f"{counts(per_seed[s])[0]}/{counts(per_seed[s])[1]}" if s in per_seed else "-"
+                for s in seeds]
+        pooled = counts([r for rows in per_seed.values() for r in rows])
+        lines.append(f"| {TASK_TITLES.get(t, t)} | {VARIANT_TITLES.get(v, v)} | "
+                     + " | ".join(cols) + f" | {format_rate(*pooled)} | "
+                     f"{100 * (max(share) - min(share)):.0f} pts |")
     return "\n".join(lines)
 
 
