@@ -1,0 +1,101 @@
+"""Does a trained policy's tactile pathway tell touched frames from untouched ones?
+
+Replays recorded episodes through the policy exactly as `open_loop_fit.py` does (the closed-loop
+controller fed the recorded observations) and keeps the tactile tokens (B, N, W) of every
+predicted chunk, pooled over the N tokens. Printed:
+
+- the collapse monitors training logs for the prediction variants (mean off-diagonal cosine of
+  the pooled tokens, per-dimension std of their unit vectors), here for any tactile variant, so
+  Tactile w/o Prediction can be set beside the others;
+- touch separation: the distance between the mean token of touched chunks (the recording's
+  press/release events, for tasks that log them: Back-Tap) and of untouched ones, over the
+  mean distance of a token to its own class mean. Near 0: the pathway carries no sign of
+  touch, and the policy cannot act on it.
+
+    python benchmarks/tactile_tokens_probe.py CHECKPOINT DATASET [--episodes 2] [--execute 16]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+
+def tokens_and_touch(checkpoint: str, data: str, episode: int, execute: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(chunks, W) pooled tactile tokens and (chunks,) whether the robot was being touched when
+    each chunk was predicted."""
+    import inspect
+    import json
+    from pathlib import Path
+    from unittest import mock
+
+    import torch
+    from open_loop_fit import replay  # the sibling benchmark script
+
+    from univlat.model.inference import ChunkPredictor
+    from univlat.sim.policy_control import PolicyController
+
+    tokens: list[np.ndarray] = []
+    real = ChunkPredictor.from_checkpoint
+
+    def with_hook(*a, **kw):
+        pred = real(*a, **kw)
+        if pred.policy.tactile is None:
+            raise SystemExit(f"{checkpoint}: a variant without the tactile pathway")
+        pred.policy.tactile.register_forward_hook(
+            lambda _m, _i, out: tokens.append(out.detach().float().mean(1).cpu().numpy()))
+        return pred
+
+    with mock.patch.object(ChunkPredictor, "from_checkpoint", side_effect=with_hook), \
+            torch.no_grad():
+        replay(checkpoint, data, episode, execute)
+    z = np.concatenate(tokens)
+    meta = json.loads((Path(data) / "meta" / "sim_recording.json").read_text())
+    fps = json.loads((Path(data) / "meta" / "info.json").read_text())["fps"]
+    events = meta["episodes"][episode]["events"]
+    # the controller stands for its calibration, then predicts every `execute` steps
+    calibration = inspect.signature(PolicyController).parameters["calibration_steps"].default
+    first = calibration - 1
+    times = (first + execute * np.arange(len(z))) / fps
+    touched = np.zeros(len(z), bool)
+    for t0, name in events:
+        if name in ("press", "release"):
+            touched[times >= t0] = name == "press"
+    return z, touched
+
+
+def separation(z: np.ndarray, touched: np.ndarray) -> float:
+    if touched.all() or not touched.any():
+        return float("nan")
+    mu_t, mu_f = z[touched].mean(0), z[~touched].mean(0)
+    within = np.concatenate([np.linalg.norm(z[touched] - mu_t, axis=1),
+                             np.linalg.norm(z[~touched] - mu_f, axis=1)]).mean()
+    return float(np.linalg.norm(mu_t - mu_f) / max(within, 1e-12))
+
+
+def main() -> None:
+    import torch
+
+    from univlat.model.predictive import collapse_monitors
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("dataset")
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--execute", type=int, default=16)
+    args = ap.parse_args()
+    parts = [tokens_and_touch(args.checkpoint, args.dataset, e, args.execute)
+             for e in range(args.episodes)]
+    z = np.concatenate([p[0] for p in parts])
+    touched = np.concatenate([p[1] for p in parts])
+    mons = {k.split("/")[-1]: float(v) for k, v in
+            collapse_monitors(torch.from_numpy(z), "tokens").items()}
+    print(f"{args.checkpoint}: {len(z)} chunks, {int(touched.sum())} touched; "
+          f"off-diagonal cosine {mons['offdiag_cos']:.3f}, std {mons['std']:.3f}, "
+          f"touch separation {separation(z, touched):.2f}")
+
+
+if __name__ == "__main__":
+    main()
