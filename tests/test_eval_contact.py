@@ -202,3 +202,30 @@ def test_contact_command_names_the_task_and_writes_into_a_directory(tmp_path, mo
     assert main(["contact", str(npz), str(plain), "--out", str(tmp_path / "two.png")]) == 0
     assert seen["title"] == "Contact dynamics (right arm)"
     capsys.readouterr()
+
+
+def test_the_report_plots_each_task_on_the_sleeve_or_torso_that_it_presses(tmp_path,
+                                                                         monkeypatch):
+    """Sweeping presses the left forearm (the right arm is held clear) and Hugging's chest
+    meets the person first: a right-sleeve curve of those rollouts would be sensor noise."""
+    from univlat.eval import contact, report
+
+    raw, _ = _arm_frames()
+    quiet = np.full_like(raw, 10)
+    time = np.arange(len(raw)) / 100
+    traces = {("sweeping", "univlat"): write_rollout(
+                  tmp_path / "s.npz", time, {"left_arm": raw, "right_arm": quiet,
+                                             "torso": quiet}),
+              ("hugging", "univlat"): write_rollout(
+                  tmp_path / "h.npz", time, {"left_arm": quiet, "right_arm": quiet,
+                                             "torso": raw}),
+              ("basket", "univlat"): write_rollout(
+                  tmp_path / "b.npz", time, {"left_arm": quiet, "right_arm": raw,
+                                             "torso": quiet})}
+    drawn = {}
+    monkeypatch.setattr(contact, "plot_contact_dynamics",
+                        lambda curves, path, **kw: drawn.setdefault(path.stem, curves) and path)
+    report.contact_figures(traces, tmp_path)
+    for task in ("sweeping", "hugging", "basket"):
+        (curve,) = drawn[f"contact_{task}"]
+        assert curve.y.max() > 1.0, task  # the press, not the flat untouched skin

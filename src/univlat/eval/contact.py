@@ -101,9 +101,12 @@ def trace_from_frames(frames: dict[str, np.ndarray], times: np.ndarray, device: 
 
 
 # ---------------------------------------------------------------------------------- recordings
-#: the skin device whose response tells a task's contact story (the paper plots the right
-#: sleeve for Basket Loading; Back-Tap's touches land on the back)
-CONTACT_DEVICES = {"backtap": "torso"}
+#: the skin device whose response tells a task's contact story: the paper plots the right
+#: sleeve for Basket Loading; Back-Tap's touches land on the back; Sweeping and Cleanup sweep
+#: with the left forearm (the right arm held clear); in Hugging the chest meets the person
+#: first (the embrace then shows on both sleeves)
+CONTACT_DEVICES = {"backtap": "torso", "sweeping": "left_arm", "cleanup": "left_arm",
+                   "hugging": "torso"}
 
 
 def contact_device(task: str | None) -> str:
