@@ -106,12 +106,18 @@ def denoising(checkpoint: str, data: str, frame: int = 300) -> tuple[list, float
     return slopes, float(chunks.std(0).mean())
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def replay_arguments(description: str) -> argparse.ArgumentParser:
+    """The arguments of a script that replays recorded episodes through a checkpoint."""
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("checkpoint")
     ap.add_argument("dataset")
-    ap.add_argument("--episodes", type=int, default=2)
-    ap.add_argument("--execute", type=int, default=16)
+    ap.add_argument("--episodes", type=int, default=2, help="episodes 0..N-1 (default 2)")
+    ap.add_argument("--execute", type=int, default=16, help="tokens played per chunk")
+    return ap
+
+
+def main() -> None:
+    ap = replay_arguments(__doc__.split("\n")[0])
     ap.add_argument("--inference-steps", type=int, default=None,
                     help="flow-matching steps (default: the checkpoint's)")
     args = ap.parse_args()

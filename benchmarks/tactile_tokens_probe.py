@@ -17,8 +17,6 @@ predicted chunk, pooled over the N tokens. Printed:
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 
 
@@ -77,15 +75,11 @@ def separation(z: np.ndarray, touched: np.ndarray) -> float:
 
 def main() -> None:
     import torch
+    from open_loop_fit import replay_arguments
 
     from univlat.model.predictive import collapse_monitors
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("checkpoint")
-    ap.add_argument("dataset")
-    ap.add_argument("--episodes", type=int, default=2)
-    ap.add_argument("--execute", type=int, default=16)
-    args = ap.parse_args()
+    args = replay_arguments(__doc__.split("\n")[0]).parse_args()
     parts = [tokens_and_touch(args.checkpoint, args.dataset, e, args.execute)
              for e in range(args.episodes)]
     z = np.concatenate([p[0] for p in parts])
