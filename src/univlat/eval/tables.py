@@ -121,12 +121,10 @@ def seed_table(records: list[dict[str, Any]]) -> str:
     order = {t: i for i, t in enumerate(TASK_ORDER)}
     for t, v in sorted(multi, key=lambda k: (order.get(k[0], 99), VARIANT_ORDER.index(k[1])
                                              if k[1] in VARIANT_ORDER else 99, k[1])):
-        per_seed = multi[(t, v)]
-        rates = [counts(rows) for rows in per_seed.values()]
-        share = [k / n for k, n in rates]
-        cols = [f"{counts(per_seed[s])[0]}/{counts(per_seed[s])[1]}" if s in per_seed else "-"
-                for s in seeds]
-        pooled = counts([r for rows in per_seed.values() for r in rows])
+        per_seed = {s: counts(rows) for s, rows in multi[(t, v)].items()}  # (k, n) per seed
+        share = [k / n for k, n in per_seed.values()]
+        cols = [f"{per_seed[s][0]}/{per_seed[s][1]}" if s in per_seed else "-" for s in seeds]
+        pooled = tuple(map(sum, zip(*per_seed.values(), strict=True)))
         lines.append(f"| {TASK_TITLES.get(t, t)} | {VARIANT_TITLES.get(v, v)} | "
                      + " | ".join(cols) + f" | {format_rate(*pooled)} | "
                      f"{100 * (max(share) - min(share)):.0f} pts |")

@@ -136,8 +136,6 @@ class EpisodeRecord:
     base_poses: np.ndarray | None = None
 
 
-
-
 def touched_devices(env: G1SkinEnv) -> list[str]:
     """Skin devices with a taxel pressed now (the newest raw frame against the episode's
     first, standing one): what a strip marks on its tiles."""
