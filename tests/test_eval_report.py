@@ -123,3 +123,35 @@ def test_the_figures_show_a_rollout_that_was_touched(tmp_path):
               "trace": str(untouched)}]
     assert _first_traces(rows) == {("sweeping", "univlat"): touched,
                                    ("sweeping", "no_tactile"): untouched}
+
+
+def test_figures_of_cells_whose_traces_are_elsewhere_are_kept_not_redrawn_partially(tmp_path):
+    """A results file copied without its run folder (the committed reference result, redrawn
+    on another machine): a cell whose traces are gone keeps its earlier body map, and its
+    task's contact figure is not redrawn from the other cells alone; the report says so."""
+    from univlat.eval.report import write_report
+
+    here = _trace(tmp_path / "here.npz", 0, True)
+    rows = [{"task": "basket", "variant": v, "seed": 42, "episode": 100000, "success": True,
+             "reason": "ok", "trace": str(p)}
+            for v, p in (("no_tactile", here), ("univlat", tmp_path / "gone" / "e.npz"))]
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = tmp_path / "report"
+    out.mkdir()
+    earlier = {n: b"earlier drawing " + n.encode()
+               for n in ("contact_basket.png", "bodymap_basket_univlat.png")}
+    for name, data in earlier.items():
+        (out / name).write_bytes(data)
+    text = write_report([results], out).read_text()
+    for name, data in earlier.items():
+        assert (out / name).read_bytes() == data, name  # kept as it was
+        assert f"({name})" in text, name
+    assert (out / "bodymap_basket_no_tactile.png").is_file()  # its trace is here: drawn
+    assert "traces of 1 cells are not on this machine (Basket Loading / Uni-VLaT)" in text
+    assert "No rollout in these results kept its skin trace" not in text
+
+    (out / "contact_basket.png").unlink()  # no earlier drawing: drawn from what is here
+    text = write_report([results], out).read_text()
+    assert Image.open(out / "contact_basket.png").size[0] > 200
+    assert text.count("(contact_basket.png)") == 1

@@ -55,14 +55,25 @@ def _first_traces(records: list[dict[str, Any]]) -> dict[tuple[str, str], Path]:
     return out
 
 
-def contact_figures(traces: dict[tuple[str, str], Path], out: Path) -> list[Path]:
-    """y(t) of one rollout per variant (`_first_traces`) for each task, on the task's contact
-    device (the paper's figure for Basket Loading, aligned to the handover; Back-Tap's torso
-    with its presses and releases marked)."""
+def _cells_without_traces(records: list[dict[str, Any]],
+                          traces: dict[tuple[str, str], Path]) -> list[tuple[str, str]]:
+    """(task, variant) cells whose rows name traces, none of which is on this machine (the
+    results were copied without the run folder)."""
+    named = dict.fromkeys((r["task"], r["variant"]) for r in records if r.get("trace"))
+    return [cell for cell in named if cell not in traces]
+
+
+def contact_figures(traces: dict[tuple[str, str], Path], out: Path,
+                    tasks: Sequence[str] | None = None) -> list[Path]:
+    """y(t) of one rollout per variant (`_first_traces`) for each task (or those in `tasks`),
+    on the task's contact device (the paper's figure for Basket Loading, aligned to the
+    handover; Back-Tap's torso with its presses and releases marked)."""
     from univlat.eval.contact import contact_device, plot_contact_dynamics, trace_from_rollout
 
     figures = []
     for task in dict.fromkeys(t for t, _ in traces):
+        if tasks is not None and task not in tasks:
+            continue
         curves = []
         for (t, variant), path in traces.items():
             if t == task:
@@ -149,10 +160,29 @@ def write_report(results: Sequence[str | Path], out_dir: str | Path,
         if len(backbones) > 1:
             made.append(cross_backbone_bars(records, out / "cross_backbone.png"))
         traces = _first_traces(records)  # reads the traces: once for both kinds of figure
-        made += contact_figures(traces, out)
+        missing = _cells_without_traces(records, traces)
+        # a task with a cell's traces missing keeps an earlier drawing of its contact figure
+        # rather than one redrawn without that cell
+        kept = [p for p in dict.fromkeys(out / f"contact_{t}.png" for t, _ in missing)
+                if p.is_file()]
+        redraw = [t for t, _ in traces if out / f"contact_{t}.png" not in kept]
+        made += contact_figures(traces, out, tasks=redraw)
         made += body_maps(records, traces, out)
-        parts += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in made] + [""]
-        if not traces:
+        kept += [p for p in (out / f"bodymap_{t}_{v}.png" for t, v in missing) if p.is_file()]
+        # contact figures before body maps, drawn or kept
+        shown = made[:1] + sorted(made[1:] + kept, key=lambda p: not p.name.startswith(
+            ("contact_", "cross_backbone")))
+        parts += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in shown] + [""]
+        if missing:
+            cells = ", ".join(f"{TASK_TITLES.get(t, t)} / {VARIANT_TITLES.get(v, v)}"
+                              for t, v in missing)
+            parts += [f"The skin traces of {len(missing)} cells are not on this machine "
+                      f"({cells}). "
+                      + (f"{len(kept)} figures that need them are kept from an earlier "
+                         "drawing: " + ", ".join(p.name for p in kept) + ". "
+                         if kept else "")
+                      + "Rerun those cells' rollouts with traces to redraw them.", ""]
+        if not traces and not missing:
             parts += ["No rollout in these results kept its skin trace (they were run with "
                       "`--no-traces`, or by an older `univlat bench`), so there are no "
                       "contact-dynamics plots or body maps; rerun the rollouts with traces to "
