@@ -148,7 +148,7 @@ def test_figures_of_cells_whose_traces_are_elsewhere_are_kept_not_redrawn_partia
         assert (out / name).read_bytes() == data, name  # kept as it was
         assert f"({name})" in text, name
     assert (out / "bodymap_basket_no_tactile.png").is_file()  # its trace is here: drawn
-    assert "traces of 1 cells are not on this machine (Basket Loading / Uni-VLaT)" in text
+    assert "traces of 1 cell are not on this machine (Basket Loading / Uni-VLaT)" in text
     assert "No rollout in these results kept its skin trace" not in text
 
     (out / "contact_basket.png").unlink()  # no earlier drawing: drawn from what is here

@@ -4,7 +4,9 @@ Writes `report.md` (success table with Avg. and Avg. w/o Back-Tap, the ablation 
 Composed Cleanup stage score, the validity-check table, the dataset statistics) and figures:
 `success.png`, `cross_backbone.png` (when results span backbones), `contact_<task>.png` (the
 right-arm response y(t) of one rollout per variant, aligned with the task's events, for tasks
-that log events or when traces exist) and `bodymap_<task>_<variant>.png`.
+that log events or when traces exist) and `bodymap_<task>_<variant>.png`. A cell whose rows
+name traces that are not on this machine keeps the figures already in the folder (its body
+map, its task's contact figure), and the report names it.
 """
 
 from __future__ import annotations
@@ -176,7 +178,8 @@ def write_report(results: Sequence[str | Path], out_dir: str | Path,
         if missing:
             cells = ", ".join(f"{TASK_TITLES.get(t, t)} / {VARIANT_TITLES.get(v, v)}"
                               for t, v in missing)
-            parts += [f"The skin traces of {len(missing)} cells are not on this machine "
+            parts += [f"The skin traces of {len(missing)} cell{'s' * (len(missing) != 1)} "
+                      "are not on this machine "
                       f"({cells}). "
                       + (f"{len(kept)} figures that need them are kept from an earlier "
                          "drawing: " + ", ".join(p.name for p in kept) + ". "
