@@ -3,10 +3,10 @@
 Writes `report.md` (success table with Avg. and Avg. w/o Back-Tap, the ablation table, the
 Composed Cleanup stage score, the validity-check table, the dataset statistics) and figures:
 `success.png`, `cross_backbone.png` (when results span backbones), `contact_<task>.png` (the
-right-arm response y(t) of one rollout per variant, aligned with the task's events, for tasks
-that log events or when traces exist) and `bodymap_<task>_<variant>.png`. A cell whose rows
-name traces that are not on this machine keeps the figures already in the folder (its body
-map, its task's contact figure), and the report names it.
+response y(t) of one rollout per variant on the skin the task presses, aligned with the task's
+events, for tasks that log events or when traces exist) and `bodymap_<task>_<variant>.png`.
+A cell whose rows name traces that are not on this machine keeps the figures already in the
+folder (its body map, its task's contact figure), and the report names it.
 """
 
 from __future__ import annotations
