@@ -262,3 +262,19 @@ def test_the_chunked_expert_decides_once_per_chunk():
         played.append(float(ctrl(env, {})[0]))
     assert calls == [0, 4, 8]  # decisions at chunk starts only
     assert played == [0, 0, 0, 0, 4, 4, 4, 4, 8, 8]  # held through each chunk
+
+
+def test_standby_skin_frames_are_noisy_reads_before_the_clock_and_refused_after():
+    env = G1SkinEnv(make_task("backtap"), SimSettings(camera=False))
+    env.reset(0)
+    frames = env.standby_skin_frames(4)
+    assert len(frames) == 4 and set(frames[0]) == {"torso", "left_arm", "right_arm"}
+    assert env.step_index == 0 and env.time == 0.0 and len(env.skin_frames) == 1
+    torso = np.stack([f["torso"] for f in frames]).astype(np.float32)
+    assert torso.std(axis=0).mean() > 0.1  # fresh noise on every read, nothing touching
+    with pytest.raises(ValueError, match="n >= 1"):
+        env.standby_skin_frames(0)
+    env.step(encode_command())
+    with pytest.raises(RuntimeError, match="1 control steps"):
+        env.standby_skin_frames(2)
+    env.close()

@@ -16,26 +16,45 @@ from univlat.sim.tasks import make_task
 
 
 @pytest.mark.parametrize("variant", ["univlat", "no_tactile"])
-def test_policy_controller_calibrates_then_plays_chunks(tmp_path, variant):
+def test_policy_controller_calibrates_before_the_clock_then_plays_chunks(tmp_path, variant):
     ckpt = write_tiny_checkpoint(tmp_path / "ck", variant)
     ctrl = PolicyController(ChunkPredictor.from_checkpoint(ckpt), execute=8)
     env = G1SkinEnv(make_task("backtap"), SimSettings(camera_size=(32, 32)))
     obs = env.reset(0)
     ctrl.reset(env, 0)
+    # the calibration's standby is not part of the episode: its clock and stream are untouched
+    assert env.step_index == 0 and env.time == 0.0 and len(env.skin_frames) == 1
     tokens = []
     for _ in range(30):
         token = ctrl(env, obs)
         tokens.append(token)
         obs = env.step(token)
-    stand = encode_command()
-    for t in tokens[:9]:  # the skin baseline is calibrated while standing
-        np.testing.assert_array_equal(t, stand)
     assert all(t.shape == (64,) and np.all(np.isfinite(t)) for t in tokens)
-    assert len(ctrl.inference_seconds) == 3  # chunks at steps 9, 17, 25
-    assert not np.allclose(tokens[9], stand)  # the policy, not the calibration pose
-    assert len(ctrl.history) == 4 and ctrl.history[-1].shape == (144,)
-    assert set(ctrl.baseline) == {"torso", "left_arm", "right_arm"}
+    assert len(ctrl.inference_seconds) == 4  # chunks at steps 0, 8, 16, 24: no standing first
+    assert not np.allclose(tokens[0], encode_command())  # the policy acts from the first step
+    if variant == "univlat":
+        assert len(ctrl.history) == 4 and ctrl.history[-1].shape == (144,)
+        assert set(ctrl.baseline) == {"torso", "left_arm", "right_arm"}
+    else:
+        assert ctrl.baseline is None  # no skin pathway, nothing calibrated
     env.close()
+
+
+def test_policy_controller_baseline_is_the_mean_of_the_standby_frames(tmp_path):
+    ckpt = write_tiny_checkpoint(tmp_path / "ck", "univlat")
+    ctrl = PolicyController(ChunkPredictor.from_checkpoint(ckpt), execute=8,
+                            calibration_steps=5)
+    env = G1SkinEnv(make_task("backtap"), SimSettings(camera=False))
+    env.reset(3)
+    ctrl.reset(env, 3)
+    twin = G1SkinEnv(make_task("backtap"), SimSettings(camera=False))
+    twin.reset(3)  # the same episode: the same baseline offsets and noise stream
+    frames = twin.standby_skin_frames(5)
+    for dev in ("torso", "left_arm", "right_arm"):
+        expected = np.mean([f[dev].astype(np.float64) for f in frames], axis=0)
+        np.testing.assert_allclose(ctrl.baseline[dev], expected, rtol=0, atol=1e-4)
+        # averaging 5 noisy reads: not any single one of them
+        assert not np.array_equal(ctrl.baseline[dev], frames[0][dev].astype(np.float32))
 
 
 def test_policy_controller_errors(tmp_path):
@@ -98,11 +117,11 @@ def test_policy_controller_rejects_invalid_chunks_and_keeps_playing(tmp_path):
     obs = env.reset(0)
     ctrl.reset(env, 0)
     tokens = []
-    for _ in range(20):
+    for _ in range(12):
         tokens.append(float(ctrl(env, obs)[0]))
         obs = env.step(np.zeros(64, np.float32))
     env.close()
-    # 9 standing steps of skin calibration; chunk 1 for 4 steps; the NaN chunk is rejected,
-    # so chunk 1 goes on for 4 more; then chunk 3
-    assert tokens == pytest.approx([0.0] * 9 + [0.1] * 8 + [0.2] * 3)
+    # chunk 1 from the first step for 4 steps; the NaN chunk is rejected, so chunk 1 goes on
+    # for 4 more; then chunk 3
+    assert tokens == pytest.approx([0.1] * 8 + [0.2] * 4)
     assert ctrl.chunks == 3 and ctrl.chunks_rejected == 1

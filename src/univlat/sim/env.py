@@ -111,6 +111,21 @@ class G1SkinEnv:
         self.task.after_control_step(self)
         return self.observation()
 
+    def standby_skin_frames(self, n: int) -> list[dict[str, np.ndarray]]:
+        """`n` skin samples of the robot standing untouched before the episode's clock starts,
+        the world held still (fresh noise, the reset pose): what a deployment calibrates the
+        skin baseline on before it sends SONIC `start`, so the episode's first control step
+        already has touch, as every demonstration's does. Not part of the episode's stream."""
+        if self.skin is None:
+            raise RuntimeError("standby skin frames: this simulator has no skin "
+                               "(SimSettings.skin is False)")
+        if self.step_index != 0:
+            raise RuntimeError(f"standby skin frames: only before the episode's first step "
+                               f"(the clock has run {self.step_index} control steps)")
+        if n < 1:
+            raise ValueError(f"standby skin frames: n >= 1 expected, got {n}")
+        return [self.skin.read(self.data) for _ in range(n)]
+
     def _sample_skin(self) -> None:
         if self.skin is None:
             return

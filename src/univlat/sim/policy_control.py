@@ -1,7 +1,9 @@
 """Drive the simulator with a trained policy, as the robot-side loop drives the real G1.
 
-Per control step: raw skin counts -> the checkpoint's own preprocessing (baseline from a short
-standing calibration, deadband, pooling, region scale) -> a rolling 4-frame history; every
+Before the episode's clock starts the skin baseline is calibrated on a short standby of the
+robot standing untouched, as the deployment runner does before it sends SONIC `start`. Per
+control step: raw skin counts -> the checkpoint's own preprocessing (that baseline, deadband,
+pooling, region scale) -> a rolling 4-frame history; every
 `execute` steps a new chunk is predicted from the current observation and its first `execute`
 tokens are played open-loop (synchronous; latency compensation belongs to the deployment
 scheduler). Every chunk passes the deployment's validity check first; a rejected chunk is
@@ -32,8 +34,10 @@ class PolicyController:
         if not 1 <= execute <= horizon:
             raise ValueError(f"execute: expected 1..{horizon} (the chunk length), got {execute}")
         self.predictor, self.execute, self.calibration_steps = predictor, execute, calibration_steps
-        self.preprocessor = predictor.tactile_preprocessor
         self.uses_tactile = predictor.policy.tactile is not None
+        # a checkpoint without a tactile pathway may still carry its dataset's skin preprocessing;
+        # it reads no skin, so nothing is calibrated for it
+        self.preprocessor = predictor.tactile_preprocessor if self.uses_tactile else None
         if self.uses_tactile and self.preprocessor is None:
             raise ValueError("checkpoint has a tactile pathway but no saved skin preprocessing "
                              "(normalization.json extras 'tactile_preprocessor')")
@@ -45,7 +49,6 @@ class PolicyController:
 
     def reset(self, env: G1SkinEnv, seed: int) -> None:
         self.generator = torch.Generator().manual_seed(seed)
-        self.raw: list[dict[str, np.ndarray]] = []
         self.baseline: dict[str, np.ndarray] | None = None
         self.history: deque[np.ndarray] = deque(maxlen=self.history_len)
         self.chunk: np.ndarray | None = None
@@ -54,24 +57,20 @@ class PolicyController:
         self.inference_seconds: list[float] = []
         self.chunks = self.chunks_rejected = 0
         self.since_request = 0  # steps since the last prediction (0: predict now)
+        if self.preprocessor is not None:
+            standby = env.standby_skin_frames(self.calibration_steps)
+            self.baseline = {d: estimate_baseline(np.stack([f[d] for f in standby]),
+                                                  self.calibration_steps)
+                             for d in self.preprocessor.layout.device_names}
 
     def _features(self, obs: dict[str, Any]) -> np.ndarray | None:
         if self.preprocessor is None:
             return None
         frames = {d: obs[f"observation.tactile.{d}"] for d in self.preprocessor.layout.device_names}
-        if self.baseline is None:
-            self.raw.append(frames)
-            if len(self.raw) < self.calibration_steps:
-                return None
-            self.baseline = {d: estimate_baseline(np.stack([f[d] for f in self.raw]),
-                                                  self.calibration_steps)
-                             for d in frames}
         return np.asarray(self.preprocessor(frames, self.baseline), np.float32)
 
     def __call__(self, env: G1SkinEnv, obs: dict[str, Any]) -> np.ndarray:
         feat = self._features(obs)
-        if self.preprocessor is not None and feat is None:
-            return encode_command()  # stand still while the skin baseline is calibrated
         if feat is not None:
             if not self.history:
                 self.history.extend([feat] * self.history_len)  # pad like the training windows

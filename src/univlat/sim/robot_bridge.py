@@ -183,8 +183,8 @@ class SimRobotBridge:
             if stop is not None and stop.is_set():
                 return False
             self.state_pub.publish(self._state(self.token))
-            for _ in range(env.physics_per_control // env.physics_per_skin):
-                frames = env.skin.read(env.data) if env.skin is not None else {}
+            per_control = env.physics_per_control // env.physics_per_skin
+            for frames in (env.standby_skin_frames(per_control) if env.skin is not None else []):
                 for dev, counts in frames.items():
                     self.skin_pub.send(pack_skin_frame(dev, counts, env.time))
             if views and k % env.settings.camera_every == 0:
