@@ -1,5 +1,5 @@
-"""Where in a task does a trained policy fail? The expert acts until it enters a phase, then
-the policy takes over from the expert's own state (issue 14, step 1).
+"""Where in a task does a trained policy fail? The expert acts until it enters a phase (or
+until a time), then the policy takes over from the expert's own state (issue 14, step 1).
 
 A policy that fails from the start may fail because of one early phase, after which nothing
 it does is in the demonstrations; handing over later isolates the phase it cannot do. The
@@ -10,9 +10,11 @@ expert's are executed.
     python benchmarks/handover_probe.py CHECKPOINT --task sweeping --until sweep \
         --seeds 100000 100001 [--trace SEED] [--codec-crf 30]
 
-`--until none` is the plain closed loop. `--trace SEED` prints, every 0.5 s after the handover,
-the base pose and the robot-table force of one more rollout. `--codec-crf` passes every live
-camera frame through the recording's video codec at that CRF (as the training frames were).
+`--until none` is the plain closed loop; `--at-time S` hands over at S seconds whatever the
+phase (an early handover: does the policy fail only to get going?). `--trace SEED` prints,
+every 0.5 s after the handover, the base pose and the robot-table force of one more rollout.
+`--codec-crf` passes every live camera frame through the recording's video codec at that CRF
+(as the training frames were).
 """
 
 from __future__ import annotations
@@ -37,10 +39,13 @@ def codec_roundtrip(image: np.ndarray, crf: int) -> np.ndarray:
 
 
 class Handover:
-    """The expert until its `phase` first equals `until`, the policy from then on."""
+    """The expert until its `phase` first equals `until` (or until `at_time` seconds), the
+    policy from then on."""
 
-    def __init__(self, policy: Any, until: str, codec_crf: int | None = None) -> None:
+    def __init__(self, policy: Any, until: str, codec_crf: int | None = None,
+                 at_time: float | None = None) -> None:
         self.policy, self.until, self.codec_crf = policy, until, codec_crf
+        self.at_time = at_time
         self.trace_every: int | None = None
 
     def reset(self, env: Any, seed: int) -> None:
@@ -61,9 +66,12 @@ class Handover:
         if self.codec_crf is not None:
             obs = self._recorded_look(obs)
         token = self.policy(env, obs)
-        if self.until != "none" and self.handed_at is None:
+        if (self.until != "none" or self.at_time is not None) and self.handed_at is None:
             expert = env.task.expert(env)  # advances the expert's phase machine
-            if getattr(env.task, "phase", None) != self.until:
+            if self.at_time is not None:
+                if env.time < self.at_time - 1e-9:
+                    return expert
+            elif getattr(env.task, "phase", None) != self.until:
                 return expert
             self.handed_at = round(env.time, 2)
         if self.trace_every and round(env.time * 50) % self.trace_every == 0:
@@ -80,6 +88,8 @@ def main() -> None:
     ap.add_argument("--task", default="sweeping")
     ap.add_argument("--until", default="sweep",
                     help="the expert's phase at which the policy takes over; none: from the start")
+    ap.add_argument("--at-time", type=float, default=None,
+                    help="hand over at this time (s) instead of at a phase")
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(100_000, 100_005)))
     ap.add_argument("--execute", type=int, default=None, help="tokens per chunk (the task's)")
     ap.add_argument("--trace", type=int, default=None, help="one more rollout, traced")
@@ -98,7 +108,7 @@ def main() -> None:
     task = make_task(args.task)
     policy = PolicyController(ChunkPredictor.from_checkpoint(args.checkpoint),
                               execute=args.execute or task.execute_tokens)
-    ctrl = Handover(policy, args.until, args.codec_crf)
+    ctrl = Handover(policy, args.until, args.codec_crf, args.at_time)
     env = G1SkinEnv(task, SimSettings())
     wins = 0
     for seed in args.seeds:
@@ -106,8 +116,9 @@ def main() -> None:
         wins += result.success
         print(json.dumps({"seed": seed, "until": args.until, "handed_at": ctrl.handed_at,
                           "success": result.success, "reason": result.reason,
-                          "stages": result.stages}), flush=True)
-    print(f"{wins}/{len(args.seeds)} successful, handed over at the expert's {args.until!r}")
+                          "stages": result.stages, "metrics": result.metrics}), flush=True)
+    where = f"{args.at_time} s" if args.at_time is not None else f"the expert's {args.until!r}"
+    print(f"{wins}/{len(args.seeds)} successful, handed over at {where}")
     if args.trace is not None:
         ctrl.trace_every = 25
         print(f"traced rollout, seed {args.trace}:")

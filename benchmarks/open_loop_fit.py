@@ -32,10 +32,15 @@ GROUPS = {"base velocity": slice(0, 3), "waist": slice(3, 6), "left arm": slice(
 
 
 class ReplayEnv:
-    """The policy controller's view of an environment: the instruction and the step."""
+    """The policy controller's view of an environment: the instruction, and as the standby the
+    skin is calibrated on, the episode's first recorded frames (the baseline training used)."""
 
-    def __init__(self, instruction: str) -> None:
+    def __init__(self, instruction: str, skin: dict[str, np.ndarray]) -> None:
         self.task = SimpleNamespace(instruction=instruction)
+        self.skin = skin  # device -> (T, C) recorded raw counts
+
+    def standby_skin_frames(self, n: int) -> list[dict[str, np.ndarray]]:
+        return [{d: frames[k] for d, frames in self.skin.items()} for k in range(n)]
 
 
 def replay(checkpoint: str, data: str, episode: int, execute: int,
@@ -55,7 +60,9 @@ def replay(checkpoint: str, data: str, episode: int, execute: int,
     if inference_steps:  # a diagnosis knob: is the error the sampler's resolution?
         predictor.policy.cfg.head.num_inference_steps = inference_steps
     ctrl = PolicyController(predictor, execute=execute)
-    env = ReplayEnv(instruction)
+    prefix = "observation.tactile."
+    env = ReplayEnv(instruction, {k[len(prefix):]: v for k, v in arrays.items()
+                                  if k.startswith(prefix)})
     ctrl.reset(env, seed=episode)
     n = len(arrays["observation.state"])
     policy, expert = [], []
@@ -63,8 +70,7 @@ def replay(checkpoint: str, data: str, episode: int, execute: int,
         obs = {key: arrays[key][k] for key in arrays if key.startswith("observation.")}
         policy.append(token_to_command(ctrl(env, obs)))
         expert.append(token_to_command(arrays["action.motion_token"][k]))
-    skip = ctrl.calibration_steps  # the controller stands while it calibrates the skin
-    return np.asarray(policy)[skip:], np.asarray(expert)[skip:]
+    return np.asarray(policy), np.asarray(expert)
 
 
 def denoising(checkpoint: str, data: str, frame: int = 300) -> tuple[list, float]:
