@@ -15,22 +15,26 @@ Script: the embrace begins the first time both forearms touch the person at once
 force above 1 N). From 0.3 s later the person leans 3 cm into the robot (over 0.5 s), so the
 chest skin feels the hug, and loses it first when they leave. `hold_s` (3-5 s) after the
 embrace began the person disengages: the PD target moves away from the robot (0.8 m/s^2 up to
-0.3 m/s, 0.5 m beyond where they stood) with the pull capped at 45 N, so arms that stay closed
-are pulled on, not torn through.
+0.3 m/s, 1.2 m beyond where they stood) with the pull capped at 45 N, so arms that stay closed
+are pulled on, not torn through. They walk farther than any approach starts (0.7-1.1 m), so the
+end of an episode does not look like its start to a policy without memory.
 
 Expert (privileged: the person's true pose, the true chest-person distance, arm-person
 clearance and contact forces, the script's disengage time): raise both arms into an open ring
 (upper arms forward and out, yawed 1 rad) in the first second while walking up with lateral
 correction, forward speed 1.2/s times the chest's distance to the person (at most 0.35 m/s, at
-least 0.01 m/s), so it creeps the last centimetre. Touch, not distance, ends the walk: once the
-true contact force between the person and the torso link (the chest garment) exceeds 2.5 N, it
-walks on for a person-like reaction delay of 0.2 s, then stops (the chest stays lightly in
-contact, about 1-3 N, with a transient of up to ~25 N at first touch on the stiffest clothing),
-so the chest skin lights before the arms move, the cue a policy needs to stop walking. Then it
-closes each arm along a fixed path (shoulder adduction plus elbow flexion), slowing from 0.6 to
-0.12 of the path per second as the arm nears the person, until its forearm presses with 4 N,
-then holds 8 N with a slow integral loop per arm; 0.2 s after the person starts to leave, it
-opens both arms (0.5 s), steps back 0.2 m and lowers the arms to nominal.
+least 0.01 m/s), so it creeps the last centimetre. The speed is commanded as is, no ramp of the
+expert's own: the decoder's base servo smooths it, and a ramp would be expert state that no
+observation shows (a policy copying it from standing still creeps at the ramp's first step).
+Touch, not distance, ends the walk: once the true contact force between the person and the
+torso link (the chest garment) exceeds 2.5 N, it walks on for a person-like reaction delay of
+0.2 s, then stops (the chest stays lightly in contact, about 1-3 N, with a transient of up to
+~25 N at first touch on the stiffest clothing), so the chest skin lights before the arms move,
+the cue a policy needs to stop walking. Then it closes each arm along a fixed path (shoulder
+adduction plus elbow flexion), slowing from 0.6 to 0.12 of the path per second as the arm nears
+the person, until its forearm presses with 4 N, then holds 8 N with a slow integral loop per
+arm; 0.2 s after the person starts to leave, it opens both arms (0.5 s) and lowers them to
+nominal (1 s), standing where it hugged.
 
 Success, in the paper's order; each criterion counts only once the one before it is possible
 (no embrace: not gentle, not smooth; no disengagement: no release; no release: no stand):
@@ -79,7 +83,7 @@ PERSON_MASS = 45.0
 PERSON_KP, PERSON_KD, PERSON_FMAX = 600.0, 250.0, 150.0
 PERSON_ROT_KP, PERSON_ROT_KD = 300.0, 40.0
 LEAN_M, LEAN_DELAY_S, LEAN_RAMP_S = 0.03, 0.3, 0.5  # the person leans into the embrace
-RETREAT_SPEED, RETREAT_ACCEL, RETREAT_DIST, RETREAT_FMAX = 0.3, 0.8, 0.5, 45.0
+RETREAT_SPEED, RETREAT_ACCEL, RETREAT_DIST, RETREAT_FMAX = 0.3, 0.8, 1.2, 45.0
 
 CONTACT_N = 1.0  # a forearm "touches" above this
 EMBRACE_S = 1.0
@@ -325,15 +329,15 @@ class HumanRobotHugging(Task):
             for side in self.grip:
                 self.grip[side] = max(0.0, self.grip[side] - 1.5 * dt)
             if max(self.grip.values()) == 0.0:
-                self.phase, self.phase_t = "back", t
-        elif self.phase == "back":
-            vx_goal, vy = -0.2, 0.0
+                self.phase, self.phase_t = "lower", t
+        elif self.phase == "lower":
+            vx_goal, vy = 0.0, 0.0
             raise_arms = max(0.0, 1.0 - (t - self.phase_t) / 1.0)
             if t - self.phase_t > 1.0:
                 self.phase = "stand"
         elif self.phase == "stand":
             vy, raise_arms = 0.0, 0.0
-        self.vx += float(np.clip(vx_goal - self.vx, -0.02, 0.02))
+        self.vx = vx_goal
         left, right = self._arm_token(raise_arms, self.grip)
         return encode_command(base_velocity=(self.vx, vy, 0.0), left_arm=left, right_arm=right)
 
