@@ -179,15 +179,18 @@ def test_cells_run_in_their_order_and_each_task_trains_its_own_length(fake_pipel
     assert [n for v, n in steps if v == "univlat"] == [3600, 7200, 3600, 7200]
 
 
-def test_sweeping_is_recorded_with_dart_in_the_medium_and_full_profiles(fake_pipeline, tmp_path):
-    """Sweeping's demonstrations carry recovery labels (BENCHMARKS.md, "Why Sweeping fails at
-    the medium scale"); the other tasks' plain ones; --dart-noise sets every task's."""
+def test_sweeping_and_cleanup_are_recorded_with_dart_in_the_medium_and_full_profiles(
+        fake_pipeline, tmp_path):
+    """Sweeping's and Cleanup's demonstrations carry recovery labels (BENCHMARKS.md, "Why
+    Sweeping fails at the medium scale", "Cleanup on DART demonstrations"); the other tasks'
+    plain ones; --dart-noise sets every task's."""
+    dart = ("sweeping", "cleanup")
     for make in (E.ExperimentSettings.medium, E.ExperimentSettings.full):
         s = make()
-        assert s.dart_for("sweeping") == 0.02
-        assert {t: s.dart_for(t) for t in E.ALL_TASKS if t != "sweeping"} == dict.fromkeys(
-            (t for t in E.ALL_TASKS if t != "sweeping"), 0.0)
-    assert E.ExperimentSettings.quick().dart_for("sweeping") == 0.0
+        assert {t: s.dart_for(t) for t in dart} == dict.fromkeys(dart, 0.02)
+        assert {t: s.dart_for(t) for t in E.ALL_TASKS if t not in dart} == dict.fromkeys(
+            (t for t in E.ALL_TASKS if t not in dart), 0.0)
+    assert {E.ExperimentSettings.quick().dart_for(t) for t in dart} == {0.0}
     every = E.ExperimentSettings.medium(dart_noise=0.01, task_dart={})
     assert {every.dart_for(t) for t in E.ALL_TASKS} == {0.01}
     s = E.ExperimentSettings.medium(tasks=("backtap", "sweeping"), episodes=1, out_dir=tmp_path,
@@ -205,7 +208,8 @@ def test_dart_noise_on_the_command_line_is_every_tasks():
     parser = argparse.ArgumentParser()
     add_eval_commands(parser.add_subparsers(), ("no_tactile", "univlat"))
     plain = experiment_settings(parser.parse_args(["experiment", "--profile", "medium"]))
-    assert plain.dart_for("sweeping") == 0.02 and plain.dart_for("basket") == 0.0
+    assert plain.dart_for("sweeping") == plain.dart_for("cleanup") == 0.02
+    assert plain.dart_for("basket") == 0.0
     args = parser.parse_args(["experiment", "--profile", "medium", "--dart-noise", "0.01"])
     assert {experiment_settings(args).dart_for(t) for t in E.ALL_TASKS} == {0.01}
 

@@ -39,10 +39,12 @@ log = logging.getLogger(__name__)
 ALL_TASKS = ("backtap", "sweeping", "basket", "hugging", "cleanup")
 
 
-#: DART noise of Table Sweeping's recordings in the medium and full profiles: its policies,
-#: trained on the plain expert, lift off or press too hard once a hair off its demonstrations
-#: and never recover (0/10 every variant); 0.02 is what its expert still succeeds under
-SWEEPING_DART = {"sweeping": 0.02}
+#: DART noise of the recordings in the medium and full profiles where the plain expert's do
+#: not teach recovery: Table Sweeping's policies lift off or press too hard once a hair off
+#: the demonstrations and never recover, Cleanup's (whose first stage is a sweep) wander off
+#: (0/10 every variant on plain ones; on DART ones Cleanup's Tactile w/o Prediction reaches
+#: stage 0.37). 0.02 is what both experts still succeed under (BENCHMARKS.md)
+PROFILE_DART = {"sweeping": 0.02, "cleanup": 0.02}
 
 
 @dataclass(frozen=True)
@@ -75,8 +77,9 @@ class ExperimentSettings:
     trace_episodes: int | None = None  # with traces: only the first N rollouts per cell
     record_seed: int = 0  # first expert episode seed of the demonstrations
     dart_noise: float = 0.0  # DART noise std of the recording (0: the plain expert)
-    # per-task DART noise where it differs from `dart_noise`: Table Sweeping's demonstrations
-    # need recovery labels (BENCHMARKS.md, "Why Sweeping fails at the medium scale")
+    # per-task DART noise where it differs from `dart_noise`: Table Sweeping's and Cleanup's
+    # demonstrations need recovery labels (BENCHMARKS.md, "Why Sweeping fails at the medium
+    # scale", "Cleanup on DART demonstrations")
     task_dart: dict[str, float] = field(default_factory=dict)
     progress: bool = True
     timings: dict[str, float] = field(default_factory=dict)
@@ -103,15 +106,15 @@ class ExperimentSettings:
         Back-Tap as in the paper:
         about six hours on 2 CPU cores, resumable at every stage. Ordered so that an
         interrupted run has the main table first: main cells, then the spread, then the
-        ablations. Back-Tap trains 3600 steps, the contact tasks 7200; Sweeping's
-        demonstrations are DART recordings (`SWEEPING_DART`)."""
+        ablations. Back-Tap trains 3600 steps, the contact tasks 7200; Sweeping's and
+        Cleanup's demonstrations are DART recordings (`PROFILE_DART`)."""
         cells = [Cell(t, v, s, episodes) for t in tasks for v in MAIN_VARIANTS for s in seeds]
         cells += [Cell(t, v, spread_seed, episodes) for t in spread_tasks if t in tasks
                   for v in MAIN_VARIANTS if spread_seed not in seeds]
         cells += [Cell(t, v, s, episodes) for t in ("sweeping", "backtap") if t in tasks
                   for v in ABLATION_VARIANTS if v not in MAIN_VARIANTS for s in seeds]
         base = {"demos": 20, "steps": 7200, "task_steps": {"backtap": 3600}, "batch_size": 16,
-                "task_dart": dict(SWEEPING_DART)}
+                "task_dart": dict(PROFILE_DART)}
         return cls(cells=tuple(cells), **{**base, **kw})
 
     @classmethod
@@ -123,7 +126,7 @@ class ExperimentSettings:
         if baseline:
             cells += [Cell(t, "diffusion_policy", s, ablation_episodes) for t in tasks
                       for s in seeds]
-        base = {"demos": 50, "steps": 10000, "batch_size": 32, "task_dart": dict(SWEEPING_DART)}
+        base = {"demos": 50, "steps": 10000, "batch_size": 32, "task_dart": dict(PROFILE_DART)}
         return cls(cells=tuple(cells), **{**base, **kw})
 
 
