@@ -3,11 +3,11 @@
 Before the episode's clock starts the skin baseline is calibrated on a short standby of the
 robot standing untouched, as the deployment runner does before it sends SONIC `start`. Per
 control step: raw skin counts -> the checkpoint's own preprocessing (that baseline, deadband,
-pooling, region scale) -> a rolling 4-frame history; every
-`execute` steps a new chunk is predicted from the current observation and its first `execute`
-tokens are played open-loop (synchronous; latency compensation belongs to the deployment
-scheduler). Every chunk passes the deployment's validity check first; a rejected chunk is
-counted and the current one keeps playing (the first one rejected: the robot stands).
+pooling, region scale) -> a rolling 4-frame history; every `execute` steps a new chunk is
+predicted from the current observation and its first `execute` tokens are played open-loop
+(synchronous; latency compensation belongs to the deployment scheduler). Every chunk passes the
+deployment's validity check first; a rejected chunk is counted and the current one keeps
+playing (the first one rejected: the robot stands).
 """
 
 from __future__ import annotations
