@@ -12,8 +12,9 @@ from univlat.sim.rollout import DartExpertController
 from univlat.tactile.layout import jq_garment
 
 
-def _fake_env(token: np.ndarray) -> SimpleNamespace:
-    return SimpleNamespace(task=SimpleNamespace(expert=lambda env: token))
+def _fake_env(token: np.ndarray, weights=None) -> SimpleNamespace:
+    return SimpleNamespace(task=SimpleNamespace(expert=lambda env: token,
+                                                dart_weights=lambda env: weights))
 
 
 def test_dart_records_the_clean_decision_and_executes_noise_of_the_asked_std():
@@ -32,6 +33,24 @@ def test_dart_records_the_clean_decision_and_executes_noise_of_the_asked_std():
     assert np.allclose(diffs.std(0), 0.05, rtol=0.25)
     lag1 = np.corrcoef(diffs[:-1, 0], diffs[1:, 0])[0, 1]
     assert lag1 == pytest.approx(np.exp(-0.02 / 0.5), abs=0.02)
+
+
+def test_dart_noise_goes_only_where_the_task_lets_it():
+    """`Task.dart_weights` scales the noise per command dim, step by step: zero keeps a part of
+    the command (or a phase) clean, and the label stays the expert's either way."""
+    token = encode_command(base_velocity=(0.1, 0.0, 0.0), left_arm=[0.2] * 7)
+    weights = np.zeros(COMMAND_DIM)
+    weights[3:] = 1.0  # waist and arms only
+    env = _fake_env(token, weights)
+    ctrl = DartExpertController(sigma=0.1, tau=0.5)
+    ctrl.reset(env, seed=0)
+    diffs = np.asarray([token_to_command(ctrl(env, {})) - token_to_command(token)
+                        for _ in range(300)])
+    np.testing.assert_array_equal(ctrl.label, token)
+    np.testing.assert_allclose(diffs[:, :3], 0.0, atol=1e-6)  # the base executed clean
+    assert diffs[:, 3:].std() > 0.05
+    weights[:] = 0.0  # the task's phase changed: no noise from this step on
+    assert np.allclose(token_to_command(ctrl(env, {})), token_to_command(token), atol=1e-6)
 
 
 def test_dart_noise_is_reproducible_per_episode_seed():
@@ -96,7 +115,8 @@ class _CountingEnv:
 
     def __init__(self, token):
         self.task = SimpleNamespace(
-            expert=lambda env: token, done=lambda env: False, name="counting", instruction="",
+            expert=lambda env: token, dart_weights=lambda env: None, done=lambda env: False,
+            name="counting", instruction="",
             evaluate=lambda env: SimpleNamespace(success=True, stage_score=1.0, reason="ok"))
         self.layout = jq_garment()
         self.step_index, self.skin_times, self.skin_frames = 0, [0.0], [{}]

@@ -66,6 +66,49 @@ def test_registry_and_participants():
     assert {evaluation.sample(rng)["participant"] for _ in range(20)} == {0, 1}
 
 
+def test_demonstrations_are_recorded_with_one_participant():
+    """The paper's protocol: one participant demonstrated, two evaluated. Seed 0 draws the
+    wider participant for evaluation; its recording is of the demonstrated one."""
+    from univlat.sim.record import episode_arrays
+
+    env = make_env()
+    env.reset(0)
+    assert env.params["participant"] == 1
+    assert make_task("hugging").demonstration_task().participants == (0,)
+    episode = episode_arrays("hugging", 0, (16, 16))
+    assert episode["params"]["participant"] == 0 and episode["success"]
+
+
+def test_dart_noise_stays_off_the_base_and_the_embrace():
+    """A DART recording perturbs the waist and arms during the walk-up only: the base is never
+    perturbed, and from the chest's touch on (the grip's force loop) nothing is."""
+    from univlat.sim.rollout import DartExpertController
+
+    env = make_env(HumanRobotHugging(participants=(0,)))
+    ctrl = DartExpertController(sigma=0.1)
+
+    class Probe:
+        def reset(self, env, seed):
+            ctrl.reset(env, seed)
+            self.rows = []
+
+        def __call__(self, env, obs):
+            token = ctrl(env, obs)
+            diff = token_to_command(token) - token_to_command(ctrl.label)
+            self.rows.append((env.task.touch_t is not None, diff))
+            return token
+
+    probe = Probe()
+    result = run_episode(env, probe, seed=1).result
+    touched = np.array([t for t, _ in probe.rows])
+    diffs = np.stack([d for _, d in probe.rows])
+    assert touched.any() and (~touched).any()
+    np.testing.assert_allclose(diffs[:, :3], 0.0, atol=1e-6)
+    assert np.abs(diffs[~touched, 3:]).max() > 0.05
+    np.testing.assert_allclose(diffs[touched], 0.0, atol=1e-6)
+    assert result.success, result.reason
+
+
 def test_expert_succeeds():
     env = make_env()
     results, touched = [], []

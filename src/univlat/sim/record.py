@@ -59,7 +59,8 @@ def episode_arrays(task: str, seed: int, camera_size: tuple[int, int],
     """Run the expert once (with DART noise (sigma, tau) if sigma > 0); per-frame arrays on
     the 50 Hz grid (skin resampled from 100 Hz by latest sample, as the real recorder does),
     plus the verdict."""
-    env = G1SkinEnv(make_task(task), SimSettings(camera_size=camera_size, **(sim or {})))
+    env = G1SkinEnv(make_task(task).demonstration_task(),
+                    SimSettings(camera_size=camera_size, **(sim or {})))
     controller = DartExpertController(*dart) if dart[0] > 0 else ExpertController()
     try:
         rec = run_episode(env, controller, seed, keep_frames=True)

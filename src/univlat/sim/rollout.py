@@ -63,7 +63,8 @@ class DartExpertController:
     The noise is an Ornstein-Uhlenbeck process in the decoder's 20-dim command space (base
     velocity, waist, arms; each in [-1, 1]), stationary std `sigma`, correlation time `tau`:
     slow drifts like a policy's, not white jitter the 40 ms joint filter would average away.
-    Seeded by the episode, so a recording is reproducible. `label` is the token to record."""
+    Seeded by the episode, so a recording is reproducible. `label` is the token to record.
+    The task may keep the noise off parts of the command or phases (`Task.dart_weights`)."""
 
     def __init__(self, sigma: float = 0.05, tau: float = 0.5, control_dt: float = 0.02) -> None:
         if sigma < 0 or tau <= 0:
@@ -81,7 +82,9 @@ class DartExpertController:
         a = np.exp(-self.dt / self.tau)  # exact OU discretisation: the std stays sigma
         self.noise = a * self.noise + np.sqrt(1 - a * a) * self.sigma * \
             self.rng.standard_normal(COMMAND_DIM)
-        return command_to_token(token_to_command(self.label) + self.noise)
+        weights = env.task.dart_weights(env)  # the task's say on where noise may go now
+        noise = self.noise if weights is None else self.noise * weights
+        return command_to_token(token_to_command(self.label) + noise)
 
 
 class ConstantController:

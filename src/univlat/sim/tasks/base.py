@@ -77,6 +77,19 @@ class Task(ABC):
     def expert(self, env: G1SkinEnv) -> np.ndarray:
         """(64,) motion token from privileged state (50 Hz)."""
 
+    def dart_weights(self, env: G1SkinEnv) -> np.ndarray | None:
+        """Where a DART recording may perturb the expert now: (20,) weights on the decoder's
+        command (base velocity, waist, arms), read right after `expert` decided; None: all of
+        it, all the time. A task whose expert is a tight force loop somewhere (a hug's grip)
+        keeps the noise out of that phase, where it would only teach failed demonstrations."""
+        return None
+
+    def demonstration_task(self) -> Task:
+        """The task as demonstrations are recorded on it (default: the same task). A task whose
+        evaluation is wider than its demonstrations (Hugging: one participant demonstrated,
+        two evaluated) returns a narrowed copy."""
+        return self
+
     def after_control_step(self, env: G1SkinEnv) -> None:  # noqa: B027 - optional hook
         """Bookkeeping for `evaluate` (50 Hz)."""
 

@@ -8,8 +8,8 @@ to the side. "Clothing" is the torso's friction (0.4-1.0) and contact softness (
 constant 8-30 ms), fresh each episode. The person is held by a soft PD on position (600 N/m,
 force capped at 150 N: a robot that walks into them shoves them) and on orientation (upright),
 applied through `xfrc_applied`, like the scripted palm of `people.py`. Demonstrations use
-participant 0 only, evaluation both: `HumanRobotHugging(participants=(0,))`, or set the
-`participants` attribute before `sample`.
+participant 0 only, evaluation both, as in the paper: recordings run on
+`demonstration_task()`, which is `HumanRobotHugging(participants=(0,))`.
 
 Script: the embrace begins the first time both forearms touch the person at once (true contact
 force above 1 N). From 0.3 s later the person leans 3 cm into the robot (over 0.5 s), so the
@@ -67,7 +67,7 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 
-from univlat.sim.decoder import encode_command
+from univlat.sim.decoder import COMMAND_DIM, encode_command
 from univlat.sim.robot import ARM_JOINTS, JOINT_NAMES, WAIST_JOINTS
 from univlat.sim.skin import FOAM, GARMENT_CENTRE, GARMENT_HALF
 from univlat.sim.tasks.base import Task, TaskResult
@@ -125,6 +125,20 @@ class HumanRobotHugging(Task):
     def __init__(self, participants: tuple[int, ...] = (0, 1)) -> None:
         """`participants`: which body sizes `sample` draws from ((0,) for demonstrations)."""
         self.participants = tuple(participants)
+
+    def demonstration_task(self) -> HumanRobotHugging:
+        """The paper's protocol: demonstrations with one participant, evaluation with two."""
+        return HumanRobotHugging(participants=(0,))
+
+    def dart_weights(self, env: G1SkinEnv) -> np.ndarray:
+        """Noise on the waist and arms during the walk-up only, until the chest touches: where
+        a policy's raised arms drift from the open ring. The base is left clean (its labels
+        already follow the gap), and so is the embrace: the grip is a force loop, and noise
+        there squeezes the expert's own hugs past 60 N (BENCHMARKS.md)."""
+        w = np.zeros(COMMAND_DIM)
+        if self.phase == "approach" and self.touch_t is None:
+            w[3:] = 1.0
+        return w
 
     # ------------------------------------------------------------------ episode
     def sample(self, rng: np.random.Generator) -> dict[str, Any]:
