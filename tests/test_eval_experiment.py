@@ -179,15 +179,16 @@ def test_cells_run_in_their_order_and_each_task_trains_its_own_length(fake_pipel
     assert [n for v, n in steps if v == "univlat"] == [3600, 7200, 3600, 7200]
 
 
-def test_sweeping_and_cleanup_are_recorded_with_dart_in_the_medium_and_full_profiles(
+def test_sweeping_hugging_and_cleanup_are_recorded_with_dart_in_the_medium_and_full_profiles(
         fake_pipeline, tmp_path):
-    """Sweeping's and Cleanup's demonstrations carry recovery labels (BENCHMARKS.md, "Why
-    Sweeping fails at the medium scale", "Cleanup on DART demonstrations"); the other tasks'
-    plain ones; --dart-noise sets every task's."""
-    dart = ("sweeping", "cleanup")
+    """Sweeping's, Hugging's and Cleanup's demonstrations carry recovery labels (BENCHMARKS.md,
+    "Why Sweeping fails at the medium scale", "Cleanup on DART demonstrations", "Hugging on
+    recovery demonstrations"); the other tasks' plain ones; --dart-noise sets every task's."""
+    dart = ("sweeping", "cleanup", "hugging")
     for make in (E.ExperimentSettings.medium, E.ExperimentSettings.full):
         s = make()
-        assert {t: s.dart_for(t) for t in dart} == dict.fromkeys(dart, 0.02)
+        assert {t: s.dart_for(t) for t in dart} == {"sweeping": 0.02, "cleanup": 0.02,
+                                                    "hugging": 0.1}
         assert {t: s.dart_for(t) for t in E.ALL_TASKS if t not in dart} == dict.fromkeys(
             (t for t in E.ALL_TASKS if t not in dart), 0.0)
     assert {E.ExperimentSettings.quick().dart_for(t) for t in dart} == {0.0}

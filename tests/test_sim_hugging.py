@@ -79,9 +79,10 @@ def test_demonstrations_are_recorded_with_one_participant():
     assert episode["params"]["participant"] == 0 and episode["success"]
 
 
-def test_dart_noise_stays_off_the_base_and_the_embrace():
-    """A DART recording perturbs the waist and arms during the walk-up only: the base is never
-    perturbed, and from the chest's touch on (the grip's force loop) nothing is."""
+def test_dart_noise_goes_to_the_arms_on_the_walk_up_and_the_walk_in_the_embrace():
+    """A DART recording perturbs the waist and arms during the walk-up only (the grip is a
+    force loop), and during the embrace only the forward speed, at BASE_DART_WEIGHT of sigma,
+    so the demonstrations hold the corrections of a base pushed on or off the person."""
     from univlat.sim.rollout import DartExpertController
 
     env = make_env(HumanRobotHugging(participants=(0,)))
@@ -95,18 +96,86 @@ def test_dart_noise_stays_off_the_base_and_the_embrace():
         def __call__(self, env, obs):
             token = ctrl(env, obs)
             diff = token_to_command(token) - token_to_command(ctrl.label)
-            self.rows.append((env.task.touch_t is not None, diff))
+            task = env.task
+            self.rows.append((task.touch_t is None, task.phase in ("close", "hold"), diff))
             return token
 
     probe = Probe()
     result = run_episode(env, probe, seed=1).result
-    touched = np.array([t for t, _ in probe.rows])
-    diffs = np.stack([d for _, d in probe.rows])
-    assert touched.any() and (~touched).any()
-    np.testing.assert_allclose(diffs[:, :3], 0.0, atol=1e-6)
-    assert np.abs(diffs[~touched, 3:]).max() > 0.05
-    np.testing.assert_allclose(diffs[touched], 0.0, atol=1e-6)
+    walk_up = np.array([w for w, _, _ in probe.rows])
+    embrace = np.array([e for _, e, _ in probe.rows])
+    diffs = np.stack([d for _, _, d in probe.rows])
+    assert walk_up.any() and embrace.any()
+    np.testing.assert_allclose(diffs[:, 1:3], 0.0, atol=1e-6)  # never sideways or turning
+    np.testing.assert_allclose(diffs[walk_up, 0], 0.0, atol=1e-6)
+    assert np.abs(diffs[walk_up, 3:]).max() > 0.05
+    np.testing.assert_allclose(diffs[embrace, 3:], 0.0, atol=1e-6)
+    assert 0.005 < np.abs(diffs[embrace, 0]).max() < 0.3 * 0.1 * 5
+    np.testing.assert_allclose(diffs[~walk_up & ~embrace], 0.0, atol=1e-6)
     assert result.success, result.reason
+
+
+class PushedInTheHug:
+    """The expert, with 0.03 m/s more forward speed for 0.5 s once the hug holds."""
+
+    def reset(self, env, seed: int) -> None:
+        self.hold_t = None
+        self.labels = []
+
+    def __call__(self, env, obs) -> np.ndarray:
+        task = env.task
+        token = task.expert(env)
+        u = token_to_command(token)
+        self.labels.append((env.time, task.phase, u[0] * 0.6))
+        if task.phase == "hold" and self.hold_t is None:
+            self.hold_t = env.time
+        if self.hold_t is not None and env.time < self.hold_t + 0.5:
+            u[0] += 0.03 / 0.6
+        return command_to_token(u)
+
+
+def test_expert_holds_its_base_where_the_walk_stopped():
+    """Pushed towards the person during the hug, the expert steps back to where its walk
+    stopped (a correction a DART demonstration records), then stands: it never walks on."""
+    env = make_env()
+    ctrl = PushedInTheHug()
+    result = run_episode(env, ctrl, seed=1).result
+    task = env.task
+    push_end = ctrl.hold_t + 0.5
+    after = [(t, vx) for t, phase, vx in ctrl.labels
+             if push_end <= t < task.disengage_t and phase in ("close", "hold")]
+    assert min(vx for _, vx in after) < -0.005  # it steps back after the push
+    assert max(vx for _, vx in after) < 1e-3  # and never forward
+    back = np.hypot(*(env.base_pose()[:2] - task.stop_xy))
+    assert back < 0.01, back
+    assert result.success, result.reason
+
+
+def test_letting_go_does_not_pass_through_the_approach_ring():
+    """After the hug the arms open wider and lower than the ring they walked up with: no
+    commanded arm pose from the end of the let-go on lies near the walk-up's raise path."""
+    from univlat.sim.tasks.hugging import _OPEN
+
+    env = make_env()
+
+    class Arms:
+        def reset(self, env, seed):
+            self.rows = []
+
+        def __call__(self, env, obs):
+            token = env.task.expert(env)
+            self.rows.append((env.task.phase, token_to_command(token)[6:13] * 1.5))
+            return token
+
+    arms = Arms()
+    result = run_episode(env, arms, seed=2).result
+    assert result.success, result.reason
+    ring_path = np.stack([b * _OPEN for b in np.linspace(0.0, 1.0, 201)])
+    lowering = [q for phase, q in arms.rows if phase == "lower"]
+    assert lowering
+    for q in lowering:
+        if np.abs(q).max() > 0.4:  # raised: not yet near the nominal pose both share
+            assert np.linalg.norm(ring_path - q, axis=1).min() > 0.2
 
 
 def test_expert_succeeds():

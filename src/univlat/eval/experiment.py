@@ -43,8 +43,10 @@ ALL_TASKS = ("backtap", "sweeping", "basket", "hugging", "cleanup")
 #: not teach recovery: Table Sweeping's policies lift off or press too hard once a hair off
 #: the demonstrations and never recover, Cleanup's (whose first stage is a sweep) wander off
 #: (0/10 every variant on plain ones; on DART ones Cleanup's Tactile w/o Prediction reaches
-#: stage 0.37). 0.02 is what both experts still succeed under (BENCHMARKS.md)
-PROFILE_DART = {"sweeping": 0.02, "cleanup": 0.02}
+#: stage 0.37). 0.02 is what both experts still succeed under (BENCHMARKS.md). Hugging's
+#: at 0.1, where its task lets noise go (the arms on the walk-up, the walk in the embrace:
+#: `HumanRobotHugging.dart_weights`): without it a policy's raised arms run off the ring
+PROFILE_DART = {"sweeping": 0.02, "cleanup": 0.02, "hugging": 0.1}
 
 
 @dataclass(frozen=True)
@@ -106,8 +108,8 @@ class ExperimentSettings:
         Back-Tap as in the paper:
         about six hours on 2 CPU cores, resumable at every stage. Ordered so that an
         interrupted run has the main table first: main cells, then the spread, then the
-        ablations. Back-Tap trains 3600 steps, the contact tasks 7200; Sweeping's and
-        Cleanup's demonstrations are DART recordings (`PROFILE_DART`)."""
+        ablations. Back-Tap trains 3600 steps, the contact tasks 7200; Sweeping's, Hugging's
+        and Cleanup's demonstrations are DART recordings (`PROFILE_DART`)."""
         cells = [Cell(t, v, s, episodes) for t in tasks for v in MAIN_VARIANTS for s in seeds]
         cells += [Cell(t, v, spread_seed, episodes) for t in spread_tasks if t in tasks
                   for v in MAIN_VARIANTS if spread_seed not in seeds]

@@ -33,8 +33,17 @@ torso link (the chest garment) exceeds 2.5 N, it walks on for a person-like reac
 the cue a policy needs to stop walking. Then it closes each arm along a fixed path (shoulder
 adduction plus elbow flexion), slowing from 0.6 to 0.12 of the path per second as the arm nears
 the person, until its forearm presses with 4 N, then holds 8 N with a slow integral loop per
-arm; 0.2 s after the person starts to leave, it opens both arms (0.5 s) and lowers them to
-nominal (1 s), standing where it hugged.
+arm. From the stop until it lets go it holds its base where the walk stopped (forward speed
+-1.0/s times how far it is ahead of that point, at most 0.03 m/s): pushed on, it steps back,
+a correction a DART demonstration records and a policy's small forward bias needs. 0.2 s after
+the person starts to leave, it lets go (0.67 s) into a pose wider and lower than the ring it
+approached with, and lowers its arms to nominal from there (1 s), standing where it hugged: no
+state after the hug looks like the end of the walk-up (arms in the ring, the person near,
+nothing touching), which a policy without memory could not tell apart.
+
+DART (`dart_weights`): noise on the waist and arms during the walk-up until the chest touches;
+during the embrace on the forward speed only, at 0.3 of sigma; none elsewhere (the grip is a
+force loop that noise only breaks).
 
 Success, in the paper's order; each criterion counts only once the one before it is possible
 (no embrace: not gentle, not smooth; no disengagement: no release; no release: no stand):
@@ -101,11 +110,16 @@ GRIP_N = 8.0
 REACTION_S = 0.2  # s, a person-like delay between feeling something and acting on it
 CHEST_TOUCH_N = 2.5  # N on the torso link: the chest has touched the person
 APPROACH_GAIN, APPROACH_MAX = 1.2, 0.35  # forward speed = gain * chest gap, m/s, capped
-APPROACH_CREEP = 0.01  # m/s, the slowest approach speed: walk on at this until touch
+APPROACH_CREEP = 0.02  # m/s, the slowest approach speed: walk on at this until touch
+HOLD_GAIN, HOLD_MAX = 1.0, 0.03  # base held where the walk stopped: m/s per m, capped
+BASE_DART_WEIGHT = 0.3  # DART noise on the forward speed during the embrace, of sigma
 _CHEST_X = GARMENT_CENTRE[0] + GARMENT_HALF[0] + FOAM  # torso frame
 # left-arm offsets (pitch, roll, yaw, elbow, wrist roll, pitch, yaw); right arm mirrored
 _OPEN = np.array([-1.2, 0.7, 1.0, 0.3, 0.0, 0.0, 0.0])
 _CLOSED = np.array([-1.2, -0.2, 1.0, 1.45, 0.0, 0.0, 0.0])
+# letting go: the arms open wider and lower than the ring they approached with, so no state
+# after the hug looks like the end of the walk-up (arms in the ring, the person near, no touch)
+_LET_GO = np.array([-0.6, 1.0, 0.6, 0.3, 0.0, 0.0, 0.0])
 _MIRROR = np.array([1.0, -1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
 _ARMS = np.array([JOINT_NAMES.index(j) for j in ARM_JOINTS])
 _UPPER = np.array([JOINT_NAMES.index(j) for j in (*WAIST_JOINTS, *ARM_JOINTS)])
@@ -131,13 +145,16 @@ class HumanRobotHugging(Task):
         return HumanRobotHugging(participants=(0,))
 
     def dart_weights(self, env: G1SkinEnv) -> np.ndarray:
-        """Noise on the waist and arms during the walk-up only, until the chest touches: where
-        a policy's raised arms drift from the open ring. The base is left clean (its labels
-        already follow the gap), and so is the embrace: the grip is a force loop, and noise
-        there squeezes the expert's own hugs past 60 N (BENCHMARKS.md)."""
+        """Noise on the waist and arms during the walk-up, until the chest touches: where a
+        policy's raised arms drift from the open ring (its base labels already follow the
+        gap). During the embrace on the forward speed only, a fraction of it: the labels then
+        step back to where the walk stopped. Never on the grip, a force loop where noise
+        squeezes the expert's own hugs past 60 N (BENCHMARKS.md)."""
         w = np.zeros(COMMAND_DIM)
         if self.phase == "approach" and self.touch_t is None:
             w[3:] = 1.0
+        elif self.phase in ("close", "hold"):
+            w[0] = BASE_DART_WEIGHT
         return w
 
     # ------------------------------------------------------------------ episode
@@ -202,9 +219,11 @@ class HumanRobotHugging(Task):
         # expert state
         self.phase = "approach"
         self.grip = {"left": 0.0, "right": 0.0}
+        self.let_go = 0.0  # 0: the approach's ring, 1: the wider, lower pose of letting go
         self.phase_t = 0.0
         self.vx = 0.0
         self.touch_t: float | None = None  # when the expert felt its chest touch the person
+        self.stop_xy = np.zeros(2)  # where the walk stopped
 
     # ------------------------------------------------------------------ script
     def target(self, t: float) -> tuple[np.ndarray, float]:
@@ -296,12 +315,13 @@ class HumanRobotHugging(Task):
         return min(mujoco.mj_geomDistance(m, d, g, self.person_geom, 0.5, self._fromto)
                    for g in self.arm_geoms[side])
 
-    def _arm_token(self, blend_open: float, grip: dict[str, float]) -> tuple[np.ndarray,
-                                                                             np.ndarray]:
+    def _arm_token(self, blend_open: float, grip: dict[str, float], let_go: float = 0.0
+                   ) -> tuple[np.ndarray, np.ndarray]:
         opened, closed = _OPEN, _CLOSED
         out = []
         for side in ("left", "right"):
-            pose = blend_open * (opened + (closed - opened) * grip[side])
+            pose = blend_open * (opened + (closed - opened) * grip[side]
+                                 + (_LET_GO - opened) * let_go)
             out.append(pose if side == "left" else pose * _MIRROR)
         return out[0], out[1]
 
@@ -326,8 +346,13 @@ class HumanRobotHugging(Task):
                 vx_goal = 0.0
                 if abs(self.vx) < 1e-6 and raise_arms >= 1.0:
                     self.phase, self.phase_t = "close", t
+                    self.stop_xy = env.base_pose()[:2].copy()
         elif self.phase in ("close", "hold"):
             vy = 0.0
+            # hold the base where the walk stopped: pushed on, it steps back, not on
+            x, y, yaw = env.base_pose()
+            ahead = math.cos(yaw) * (x - self.stop_xy[0]) + math.sin(yaw) * (y - self.stop_xy[1])
+            vx_goal = float(np.clip(-HOLD_GAIN * ahead, -HOLD_MAX, HOLD_MAX))
             for side, f in (("left", fl), ("right", fr)):
                 if f < 0.5 * GRIP_N and self.phase == "close":
                     # slow down near the person: a stiff arm arriving fast is an impact
@@ -342,7 +367,8 @@ class HumanRobotHugging(Task):
         if self.phase == "release":
             for side in self.grip:
                 self.grip[side] = max(0.0, self.grip[side] - 1.5 * dt)
-            if max(self.grip.values()) == 0.0:
+            self.let_go = min(1.0, self.let_go + 1.5 * dt)
+            if max(self.grip.values()) == 0.0 and self.let_go >= 1.0:
                 self.phase, self.phase_t = "lower", t
         elif self.phase == "lower":
             vx_goal, vy = 0.0, 0.0
@@ -352,7 +378,7 @@ class HumanRobotHugging(Task):
         elif self.phase == "stand":
             vy, raise_arms = 0.0, 0.0
         self.vx = vx_goal
-        left, right = self._arm_token(raise_arms, self.grip)
+        left, right = self._arm_token(raise_arms, self.grip, self.let_go)
         return encode_command(base_velocity=(self.vx, vy, 0.0), left_arm=left, right_arm=right)
 
     # ------------------------------------------------------------------ bookkeeping
