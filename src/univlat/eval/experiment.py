@@ -79,9 +79,9 @@ class ExperimentSettings:
     trace_episodes: int | None = None  # with traces: only the first N rollouts per cell
     record_seed: int = 0  # first expert episode seed of the demonstrations
     dart_noise: float = 0.0  # DART noise std of the recording (0: the plain expert)
-    # per-task DART noise where it differs from `dart_noise`: Table Sweeping's and Cleanup's
-    # demonstrations need recovery labels (BENCHMARKS.md, "Why Sweeping fails at the medium
-    # scale", "Cleanup on DART demonstrations")
+    # per-task DART noise where it differs from `dart_noise`: Table Sweeping's, Hugging's and
+    # Cleanup's demonstrations need recovery labels (BENCHMARKS.md, "Why Sweeping fails at the
+    # medium scale", "Hugging on recovery demonstrations", "Cleanup on DART demonstrations")
     task_dart: dict[str, float] = field(default_factory=dict)
     progress: bool = True
     timings: dict[str, float] = field(default_factory=dict)
