@@ -142,8 +142,8 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     e.add_argument("--dart-noise", type=finite_float(0.0), default=None, metavar="SIGMA",
                    help="record DART recovery demonstrations for every task: noise of this std "
                    "(command units) in what the expert executes, its clean decision recorded "
-                   "(default: 0, but Table Sweeping and Cleanup 0.02 in the medium and full "
-                   "profiles)")
+                   "(default: 0, but Table Sweeping and Cleanup 0.02 and Hugging 0.1 in the "
+                   "medium and full profiles)")
     e.add_argument("--workers", type=bounded_int(1), default=2, help="parallel rollout processes")
     e.add_argument("--no-traces", action="store_true", help="do not keep per-rollout skin "
                    "traces (no contact-dynamics plots or body maps)")

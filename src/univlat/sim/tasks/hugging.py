@@ -23,7 +23,7 @@ Expert (privileged: the person's true pose, the true chest-person distance, arm-
 clearance and contact forces, the script's disengage time): raise both arms into an open ring
 (upper arms forward and out, yawed 1 rad) in the first second while walking up with lateral
 correction, forward speed 1.2/s times the chest's distance to the person (at most 0.35 m/s, at
-least 0.01 m/s), so it creeps the last centimetre. The speed is commanded as is, no ramp of the
+least 0.02 m/s), so it creeps the last centimetres. The speed is commanded as is, no ramp of the
 expert's own: the decoder's base servo smooths it, and a ramp would be expert state that no
 observation shows (a policy copying it from standing still creeps at the ramp's first step).
 Touch, not distance, ends the walk: once the true contact force between the person and the
@@ -290,22 +290,24 @@ class HumanRobotHugging(Task):
                 arms = True
         return fl, fr, fc, total, arms
 
+    @staticmethod
+    def _heading_frame(env: G1SkinEnv, point: np.ndarray) -> np.ndarray:
+        """(forward, left) of a world (x, y) point from the pelvis, in its heading frame."""
+        x, y, yaw = env.base_pose()
+        c, s = math.cos(yaw), math.sin(yaw)
+        dx, dy = point[0] - x, point[1] - y
+        return np.array([c * dx + s * dy, -s * dx + c * dy])
+
     def person_in_robot_frame(self, env: G1SkinEnv) -> np.ndarray:
         """(x, y) of the person's torso axis in the pelvis heading frame."""
-        x, y, yaw = env.base_pose()
-        p = env.data.xpos[self.person]
-        c, s = math.cos(yaw), math.sin(yaw)
-        dx, dy = p[0] - x, p[1] - y
-        return np.array([c * dx + s * dy, -s * dx + c * dy])
+        return self._heading_frame(env, env.data.xpos[self.person])
 
     def chest_gap(self, env: G1SkinEnv) -> float:
         """Distance from the chest's skin to the person's torso surface along the heading."""
         d = env.data
         chest = d.xpos[env.handles.torso] + d.xmat[env.handles.torso].reshape(3, 3) @ np.array(
             [_CHEST_X, 0.0, 0.0])
-        x, y, yaw = env.base_pose()
-        c, s = math.cos(yaw), math.sin(yaw)
-        chest_fwd = c * (chest[0] - x) + s * (chest[1] - y)
+        chest_fwd = self._heading_frame(env, chest)[0]
         return float(self.person_in_robot_frame(env)[0] - self.params["radius"] - chest_fwd)
 
     # ------------------------------------------------------------------ expert
@@ -350,8 +352,7 @@ class HumanRobotHugging(Task):
         elif self.phase in ("close", "hold"):
             vy = 0.0
             # hold the base where the walk stopped: pushed on, it steps back, not on
-            x, y, yaw = env.base_pose()
-            ahead = math.cos(yaw) * (x - self.stop_xy[0]) + math.sin(yaw) * (y - self.stop_xy[1])
+            ahead = -self._heading_frame(env, self.stop_xy)[0]
             vx_goal = float(np.clip(-HOLD_GAIN * ahead, -HOLD_MAX, HOLD_MAX))
             for side, f in (("left", fl), ("right", fr)):
                 if f < 0.5 * GRIP_N and self.phase == "close":
