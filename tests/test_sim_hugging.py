@@ -178,6 +178,34 @@ def test_letting_go_does_not_pass_through_the_approach_ring():
             assert np.linalg.norm(ring_path - q, axis=1).min() > 0.2
 
 
+def test_expert_closes_faster_than_a_policys_command_error():
+    """Mid-close the expert's elbow command leads the measured elbow by well over a trained
+    policy's command error (about 0.017 rad RMS): at half this speed the lead was 0.02 rad
+    and the policy stalled mid-close (BENCHMARKS.md, "Hugging: a close too slow to learn")."""
+    from univlat.sim.robot import JOINT_NAMES, nominal_pose
+
+    env = make_env(HumanRobotHugging(participants=(0,)))
+    joint = JOINT_NAMES.index("left_elbow_joint")
+    leads = []
+
+    class Elbow:
+        def reset(self, env, seed):
+            pass
+
+        def __call__(self, env, obs):
+            token = env.task.expert(env)
+            command = token_to_command(token)[9] * 1.5
+            measured = env.data.qpos[env.handles.qpos[joint]] - nominal_pose()[joint]
+            if env.task.phase == "close" and 0.4 < command < 1.0:
+                leads.append(command - measured)
+            return token
+
+    result = run_episode(env, Elbow(), seed=1).result
+    assert result.success, result.reason
+    assert len(leads) > 10
+    assert np.median(leads) > 0.035, np.median(leads)
+
+
 def test_expert_succeeds():
     env = make_env()
     results, touched = [], []

@@ -31,10 +31,13 @@ torso link (the chest garment) exceeds 2.5 N, it walks on for a person-like reac
 0.2 s, then stops (the chest stays lightly in contact, about 1-3 N, with a transient of up to
 ~25 N at first touch on the stiffest clothing), so the chest skin lights before the arms move,
 the cue a policy needs to stop walking. Then it closes each arm along a fixed path (shoulder
-adduction plus elbow flexion), slowing from 0.6 to 0.12 of the path per second as the arm nears
+adduction plus elbow flexion), slowing from 1.2 to 0.25 of the path per second as the arm nears
 the person, until its forearm presses with 4 N, then holds 8 N with a slow integral loop per
-arm. From the stop until it lets go it holds its base where the walk stopped (forward speed
--1.0/s times how far it is ahead of that point, at most 0.03 m/s): pushed on, it steps back,
+arm. The close is as fast as the force limit allows (at 1.5x these rates the forearms' impact
+passes 60 N): its command leads the measured elbow by about 0.045 rad, where the half-speed
+close's 0.02 rad was the size of a trained policy's command error and the policy stalled
+mid-close. From the stop until it lets go it holds its base where the walk stopped (forward
+speed -1.0/s times how far it is ahead of that point, at most 0.03 m/s): pushed on, it steps back,
 a correction a DART demonstration records and a policy's small forward bias needs. 0.2 s after
 the person starts to leave, it lets go (0.67 s) into a pose wider and lower than the ring it
 approached with, and lowers its arms to nominal from there (1 s), standing where it hugged: no
@@ -107,6 +110,8 @@ STAND_JOINT_TOL = 0.3
 
 # expert
 GRIP_N = 8.0
+# closing speed, of the open-to-closed path per second: gain times the arm's clearance, capped
+CLOSE_GAIN, CLOSE_MIN, CLOSE_MAX = 8.0, 0.25, 1.2
 REACTION_S = 0.2  # s, a person-like delay between feeling something and acting on it
 CHEST_TOUCH_N = 2.5  # N on the torso link: the chest has touched the person
 APPROACH_GAIN, APPROACH_MAX = 1.2, 0.35  # forward speed = gain * chest gap, m/s, capped
@@ -357,7 +362,8 @@ class HumanRobotHugging(Task):
             for side, f in (("left", fl), ("right", fr)):
                 if f < 0.5 * GRIP_N and self.phase == "close":
                     # slow down near the person: a stiff arm arriving fast is an impact
-                    rate = float(np.clip(4.0 * self._clearance(env, side), 0.12, 0.6))
+                    rate = float(np.clip(CLOSE_GAIN * self._clearance(env, side), CLOSE_MIN,
+                                         CLOSE_MAX))
                 else:
                     rate = float(np.clip(0.006 * (GRIP_N - f), -0.3, 0.3))
                 self.grip[side] = float(np.clip(self.grip[side] + rate * dt, 0.0, 1.0))
