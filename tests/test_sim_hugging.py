@@ -182,10 +182,12 @@ def test_expert_closes_faster_than_a_policys_command_error():
     """Mid-close the expert's elbow command leads the measured elbow by well over a trained
     policy's command error (about 0.017 rad RMS): at half this speed the lead was 0.02 rad
     and the policy stalled mid-close (BENCHMARKS.md, "Hugging: a close too slow to learn")."""
+    from univlat.sim.decoder import ARM_SCALE
     from univlat.sim.robot import JOINT_NAMES, nominal_pose
 
     env = make_env(HumanRobotHugging(participants=(0,)))
     joint = JOINT_NAMES.index("left_elbow_joint")
+    nominal = nominal_pose()[joint]
     leads = []
 
     class Elbow:
@@ -194,8 +196,8 @@ def test_expert_closes_faster_than_a_policys_command_error():
 
         def __call__(self, env, obs):
             token = env.task.expert(env)
-            command = token_to_command(token)[9] * 1.5
-            measured = env.data.qpos[env.handles.qpos[joint]] - nominal_pose()[joint]
+            command = token_to_command(token)[9] * ARM_SCALE  # left elbow, rad from nominal
+            measured = env.data.qpos[env.handles.qpos[joint]] - nominal
             if env.task.phase == "close" and 0.4 < command < 1.0:
                 leads.append(command - measured)
             return token
