@@ -3,7 +3,8 @@
 Prints every `--every` control steps from `--from` seconds: the true chest, forearm and total
 robot-person forces, whether an arm link touches, the commanded forward speed, the commanded
 elbow and shoulder-roll offsets (the open ring is elbow 0.30, roll 0.70; the closed hug elbow
-1.45, roll -0.20) and the expert's phase (its privileged script, run beside the policy). A
+1.45, roll -0.20), how far ahead of the pelvis the person's torso axis stands (m, the
+episode starts at 0.7-1.1) and the expert's phase (its privileged script, run beside the policy). A
 `checkpoint` of `expert` runs the expert itself; `--policy-drives base|upper` lets the expert
 drive the other part (`split_control_probe.py`).
 
@@ -38,8 +39,10 @@ class CommandLog:
         if self.run_expert:  # its decision is discarded: only its phase is shown
             env.task.expert(env)
         u = token_to_command(token)
+        ahead = float(env.task.person_in_robot_frame(env)[0])
         self.rows.append((u[0] * BASE_SCALE[0], u[_ELBOW_L] * ARM_SCALE,
-                          u[_ELBOW_R] * ARM_SCALE, u[_ROLL_L] * ARM_SCALE, env.task.phase))
+                          u[_ELBOW_R] * ARM_SCALE, u[_ROLL_L] * ARM_SCALE, ahead,
+                          env.task.phase))
         return token
 
 
@@ -77,14 +80,15 @@ def main() -> None:
     rec = run_episode(G1SkinEnv(task, SimSettings()), ctrl, args.seed)
     log = task.log
     print(f"seed {args.seed}: {rec.result.reason}")
-    print("    t  chest    fl    fr  total arm  vx cmd  elbow L  elbow R  roll L  expert phase")
+    print("    t  chest    fl    fr  total arm  vx cmd  elbow L  elbow R  roll L  ahead"
+          "  expert phase")
     for i, t in enumerate(log["t"]):
         if t < args.start or i % args.every:
             continue
-        vx, el, er, rl, phase = ctrl.rows[min(i, len(ctrl.rows) - 1)]
+        vx, el, er, rl, ahead, phase = ctrl.rows[min(i, len(ctrl.rows) - 1)]
         print(f"{t:5.2f} {log['chest'][i]:6.1f} {log['fl'][i]:5.1f} {log['fr'][i]:5.1f} "
               f"{log['total'][i]:6.1f} {int(log['arms_touch'][i]):3d} {vx:7.3f} {el:8.2f} "
-              f"{er:8.2f} {rl:7.2f}  {phase}")
+              f"{er:8.2f} {rl:7.2f} {ahead:6.2f}  {phase}")
 
 
 if __name__ == "__main__":

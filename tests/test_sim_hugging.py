@@ -151,20 +151,25 @@ def test_expert_holds_its_base_where_the_walk_stopped():
     assert result.success, result.reason
 
 
-def test_letting_go_does_not_pass_through_the_approach_ring():
+def test_nothing_after_the_hug_looks_like_the_walk_up():
     """After the hug the arms open wider and lower than the ring they walked up with: no
-    commanded arm pose from the end of the let-go on lies near the walk-up's raise path."""
+    commanded arm pose from the end of the let-go on lies near the walk-up's raise path. And
+    by the time the arms are back at nominal the person has walked beyond any episode's start
+    (0.7-1.1 m ahead): at a 0.3 m/s leave they were 0.55 m ahead, and trained policies walked
+    after them (BENCHMARKS.md, "Hugging: a leave that looks like a start")."""
     from univlat.sim.tasks.hugging import _OPEN
 
     env = make_env()
 
     class Arms:
         def reset(self, env, seed):
-            self.rows = []
+            self.rows, self.ahead = [], []
 
         def __call__(self, env, obs):
             token = env.task.expert(env)
             self.rows.append((env.task.phase, token_to_command(token)[6:13] * 1.5))
+            if env.task.phase == "stand":
+                self.ahead.append(env.task.person_in_robot_frame(env)[0])
             return token
 
     arms = Arms()
@@ -176,6 +181,8 @@ def test_letting_go_does_not_pass_through_the_approach_ring():
     for q in lowering:
         if np.abs(q).max() > 0.4:  # raised: not yet near the nominal pose both share
             assert np.linalg.norm(ring_path - q, axis=1).min() > 0.2
+    assert arms.ahead
+    assert min(arms.ahead) > 1.1 + 0.2, min(arms.ahead)
 
 
 def test_expert_closes_faster_than_a_policys_command_error():
@@ -254,12 +261,39 @@ def test_skin_feels_the_embrace():
     assert frame[device][channels].max() > 25
 
 
-def test_holding_on_fails_release():
+def test_holding_on_fails():
+    """Arms that stay closed when the person leaves: they walk out of the side embrace (the
+    module's "interpretation and limits"), and the arms still up fail `stand`."""
     env = make_env(HumanRobotHugging(participants=(0,)))
     result = run_episode(env, HoldOn(), 1).result
     assert not result.success
-    assert result.stages["embrace"] and not result.stages["release"], result.reason
-    assert "release" in result.reason
+    assert result.stages["embrace"] and not result.stages["stand"], result.reason
+    assert "stand: not standing still with arms down" in result.reason
+
+
+def _hug_log(task: HumanRobotHugging, last_touch_after_leave: float) -> None:
+    """A hand-made log at 50 Hz: a 2 s embrace at 8 N per forearm, the person leaving at 3 s,
+    an arm link touching until `last_touch_after_leave` s later, then standing still."""
+    t = np.arange(0, 9.0, 0.02)
+    hug = (t >= 1.0) & (t < 3.0)
+    touch = (t >= 1.0) & (t <= 3.0 + last_touch_after_leave + 1e-9)
+    task.params = {"radius": 0.13}
+    task.embrace_t, task.disengage_t = 1.0, 3.0
+    task.log = {"t": list(t), "fl": list(8.0 * hug), "fr": list(8.0 * hug),
+                "chest": list(2.0 * hug), "total": list(16.0 * touch), "arms_touch": list(touch),
+                "arm_speed": [0.1] * len(t), "base": [np.zeros(3)] * len(t),
+                "q_upper": [np.zeros(17)] * len(t)}
+
+
+@pytest.mark.parametrize(("last_touch", "released"), [(1.46, True), (1.52, False)])
+def test_release_is_no_arm_touch_from_1_5_s_after_the_leave(last_touch, released):
+    task = HumanRobotHugging()
+    _hug_log(task, last_touch)
+    checks, notes, metrics = task._checks()
+    assert checks["embrace"] and checks["gentle"] and checks["smooth"]
+    assert checks["release"] is released, notes["release"]
+    assert checks["stand"] is released  # standing is only possible once released
+    assert metrics["release_s"] == pytest.approx(last_touch, abs=0.02)
 
 
 def test_squeezing_fails_gentle():

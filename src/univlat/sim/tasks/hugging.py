@@ -14,10 +14,12 @@ participant 0 only, evaluation both, as in the paper: recordings run on
 Script: the embrace begins the first time both forearms touch the person at once (true contact
 force above 1 N). From 0.3 s later the person leans 3 cm into the robot (over 0.5 s), so the
 chest skin feels the hug, and loses it first when they leave. `hold_s` (3-5 s) after the
-embrace began the person disengages: the PD target moves away from the robot (0.8 m/s^2 up to
-0.3 m/s, 1.2 m beyond where they stood) with the pull capped at 45 N, so arms that stay closed
-are pulled on, not torn through. They walk farther than any approach starts (0.7-1.1 m), so the
-end of an episode does not look like its start to a policy without memory.
+embrace began the person disengages: the PD target walks away from the robot (1.5 m/s^2 up to
+a walking pace of 1.2 m/s, 3 m beyond where they stood) with the pull capped at 45 N, so arms
+that stay closed are pulled on, not torn through. By the time the expert's arms are back at
+nominal they are 1.35-1.4 m ahead, beyond any approach's start (0.7-1.1 m), so the end of an
+episode does not look like its start to a policy without memory (at a 0.3 m/s leave they were
+0.55 m ahead then, walking through the starts' range, and trained policies walked after them).
 
 Expert (privileged: the person's true pose, the true chest-person distance, arm-person
 clearance and contact forces, the script's disengage time): raise both arms into an open ring
@@ -95,7 +97,7 @@ PERSON_MASS = 45.0
 PERSON_KP, PERSON_KD, PERSON_FMAX = 600.0, 250.0, 150.0
 PERSON_ROT_KP, PERSON_ROT_KD = 300.0, 40.0
 LEAN_M, LEAN_DELAY_S, LEAN_RAMP_S = 0.03, 0.3, 0.5  # the person leans into the embrace
-RETREAT_SPEED, RETREAT_ACCEL, RETREAT_DIST, RETREAT_FMAX = 0.3, 0.8, 1.2, 45.0
+RETREAT_SPEED, RETREAT_ACCEL, RETREAT_DIST, RETREAT_FMAX = 1.2, 1.5, 3.0, 45.0
 
 CONTACT_N = 1.0  # a forearm "touches" above this
 EMBRACE_S = 1.0
