@@ -79,11 +79,10 @@ def test_demonstrations_are_recorded_with_one_participant():
     assert episode["params"]["participant"] == 0 and episode["success"]
 
 
-def test_dart_noise_goes_to_the_arms_on_the_walk_up_and_the_let_go_and_the_walk_in_the_embrace():
-    """A DART recording perturbs the waist and arms during the walk-up and the let-go, not
-    the grip (a force loop) nor the standing; during the embrace and the let-go the forward
-    speed, at BASE_DART_WEIGHT of sigma, so the demonstrations hold the corrections of a base
-    pushed on or off the person and of arms that leave the let-go's path."""
+def test_dart_noise_goes_to_the_arms_on_the_walk_up_and_the_walk_in_the_embrace():
+    """A DART recording perturbs the waist and arms during the walk-up only (the grip is a
+    force loop), and during the embrace only the forward speed, at BASE_DART_WEIGHT of sigma,
+    so the demonstrations hold the corrections of a base pushed on or off the person."""
     from univlat.sim.rollout import DartExpertController
 
     env = make_env(HumanRobotHugging(participants=(0,)))
@@ -98,23 +97,21 @@ def test_dart_noise_goes_to_the_arms_on_the_walk_up_and_the_let_go_and_the_walk_
             token = ctrl(env, obs)
             diff = token_to_command(token) - token_to_command(ctrl.label)
             task = env.task
-            self.rows.append((task.touch_t is None, task.phase in ("close", "hold"),
-                              task.phase in ("release", "lower"), diff))
+            self.rows.append((task.touch_t is None, task.phase in ("close", "hold"), diff))
             return token
 
     probe = Probe()
     result = run_episode(env, probe, seed=1).result
-    walk_up, embrace, let_go = (np.array([row[i] for row in probe.rows]) for i in range(3))
-    diffs = np.stack([row[3] for row in probe.rows])
-    assert walk_up.any() and embrace.any() and let_go.any()
+    walk_up = np.array([w for w, _, _ in probe.rows])
+    embrace = np.array([e for _, e, _ in probe.rows])
+    diffs = np.stack([d for _, _, d in probe.rows])
+    assert walk_up.any() and embrace.any()
     np.testing.assert_allclose(diffs[:, 1:3], 0.0, atol=1e-6)  # never sideways or turning
     np.testing.assert_allclose(diffs[walk_up, 0], 0.0, atol=1e-6)
     assert np.abs(diffs[walk_up, 3:]).max() > 0.05
-    assert np.abs(diffs[let_go, 3:]).max() > 0.05
     np.testing.assert_allclose(diffs[embrace, 3:], 0.0, atol=1e-6)
-    for phase in (embrace, let_go):
-        assert 0.005 < np.abs(diffs[phase, 0]).max() < 0.3 * 0.1 * 5
-    np.testing.assert_allclose(diffs[~walk_up & ~embrace & ~let_go], 0.0, atol=1e-6)
+    assert 0.005 < np.abs(diffs[embrace, 0]).max() < 0.3 * 0.1 * 5
+    np.testing.assert_allclose(diffs[~walk_up & ~embrace], 0.0, atol=1e-6)
     assert result.success, result.reason
 
 

@@ -47,9 +47,8 @@ state after the hug looks like the end of the walk-up (arms in the ring, the per
 nothing touching), which a policy without memory could not tell apart.
 
 DART (`dart_weights`): noise on the waist and arms during the walk-up until the chest touches;
-during the embrace on the forward speed only, at 0.3 of sigma (the grip is a force loop that
-noise only breaks); while letting go and lowering on the waist and arms, and the forward speed
-at 0.3 of sigma; none once standing (the `stand` check's 0.3 rad).
+during the embrace on the forward speed only, at 0.3 of sigma; none elsewhere (the grip is a
+force loop that noise only breaks).
 
 Success, in the paper's order; each criterion counts only once the one before it is possible
 (no embrace: not gentle, not smooth; no disengagement: no release; no release: no stand):
@@ -157,18 +156,11 @@ class HumanRobotHugging(Task):
         policy's raised arms drift from the open ring (its base labels already follow the
         gap). During the embrace on the forward speed only, a fraction of it: the labels then
         step back to where the walk stopped. Never on the grip, a force loop where noise
-        squeezes the expert's own hugs past 60 N (BENCHMARKS.md). While letting go and
-        lowering, on the waist and arms again and the forward speed: a policy's let-go runs
-        off its path back along the close into the approach's ring, and only labels recorded
-        off the path teach the way to the let-go pose (BENCHMARKS.md, "Hugging: a leave that
-        looks like a start")."""
+        squeezes the expert's own hugs past 60 N (BENCHMARKS.md)."""
         w = np.zeros(COMMAND_DIM)
         if self.phase == "approach" and self.touch_t is None:
             w[3:] = 1.0
         elif self.phase in ("close", "hold"):
-            w[0] = BASE_DART_WEIGHT
-        elif self.phase in ("release", "lower"):
-            w[3:] = 1.0
             w[0] = BASE_DART_WEIGHT
         return w
 
