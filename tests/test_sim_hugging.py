@@ -7,6 +7,7 @@ import pytest
 
 from univlat.sim.decoder import command_to_token, token_to_command
 from univlat.sim.env import G1SkinEnv, SimSettings
+from univlat.sim.robot import ARM_JOINTS, WAIST_JOINTS
 from univlat.sim.rollout import ExpertController, run_episode, trivial_controllers
 from univlat.sim.tasks import make_task
 from univlat.sim.tasks.hugging import REACTION_S, HumanRobotHugging
@@ -282,7 +283,7 @@ def _hug_log(task: HumanRobotHugging, last_touch_after_leave: float) -> None:
     task.log = {"t": list(t), "fl": list(8.0 * hug), "fr": list(8.0 * hug),
                 "chest": list(2.0 * hug), "total": list(16.0 * touch), "arms_touch": list(touch),
                 "arm_speed": [0.1] * len(t), "base": [np.zeros(3)] * len(t),
-                "q_upper": [np.zeros(17)] * len(t)}
+                "q_upper": [np.zeros(len(WAIST_JOINTS) + len(ARM_JOINTS))] * len(t)}
 
 
 @pytest.mark.parametrize(("last_touch", "released"), [(1.46, True), (1.52, False)])
