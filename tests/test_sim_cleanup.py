@@ -15,7 +15,7 @@ from univlat.sim.decoder import encode_command
 from univlat.sim.env import G1SkinEnv, SimSettings
 from univlat.sim.rollout import ExpertController, run_episode, trivial_controllers
 from univlat.sim.tasks import make_task
-from univlat.sim.tasks.cleanup import BIN_R, ComposedCleanup
+from univlat.sim.tasks.cleanup import BIN_R, ComposedCleanup, turn_to_bin
 
 EXPERT_SEEDS = range(4)
 TRIVIAL_SEEDS = {"stand": (0,), "walk": (0,), "random": (0,)}
@@ -31,6 +31,19 @@ def test_registered_and_stages() -> None:
     assert isinstance(task, ComposedCleanup)
     assert task.stage_names == ("sweep", "lift", "carry")
     assert task.duration_s == 180.0
+
+
+def test_the_turn_to_the_bin_is_the_same_in_every_episode() -> None:
+    """The bin is behind the robot when the carry begins, out of the camera's view, so which
+    way and how far the expert turns must not depend on where the bin was drawn: a choice on
+    privileged state that no observation shows cannot be learnt from demonstrations."""
+    task = ComposedCleanup()
+    rng = np.random.default_rng(0)
+    turns = np.degrees([turn_to_bin(task.sample(rng)) for _ in range(500)])
+    span = f"{turns.min():.0f}..{turns.max():.0f} deg"
+    assert (turns > 0).all() or (turns < 0).all(), f"turns both ways: {span}"
+    assert np.ptp(turns) < 20.0, f"turns spread {np.ptp(turns):.0f} deg"
+    assert (np.abs(turns) > 60).all()  # the bin is behind the robot: a real turn, always
 
 
 def test_expert_succeeds(env: G1SkinEnv) -> None:

@@ -15,7 +15,12 @@ Scene (world frame, metres; all primitives; static except the rubbish and the bo
 - 3-5 pieces of rubbish (free, 10-50 g: small boxes, paper balls with rolling friction, upright
   cans; 3-6 cm tall) at random, non-overlapping spots in x 0.21..0.32, y -0.18..0.22;
 - a black bin (static open "cylinder": floor disc and 12 wall slabs, inner radius 0.30, rim at
-  0.50) 1.6-2.4 m from the box at a random bearing of 190-300 deg (away from the tables);
+  0.50) at a designated spot (the paper's "designated position beside the black waste bin"):
+  2.0 +- 0.1 m from the box at a bearing of 245 +- 5 deg (away from the tables). It stands
+  behind the robot when the carry begins, out of the head camera's view, so the way and the
+  amount to turn must be the same in every episode: with the bearing drawn from 190-300 deg
+  the expert turned left in 73 % of episodes and right in 27 %, by 78-180 deg, a choice made on
+  privileged state that no observation showed;
 - the robot starts 0.45-0.55 m back from the high table (its hands start below the table top),
   +-5 cm sideways, heading +-0.1 rad.
 
@@ -84,6 +89,7 @@ BOX_WALL = 0.012
 BOX_MASS = 0.40
 BOX_X, BOX_Y = 0.32, HIGH_Y[0] - 0.005 - BOX_HALF[1]  # nominal centre
 BIN_R, BIN_H, BIN_WALL, BIN_SEGMENTS = 0.30, 0.60, 0.02, 12
+BIN_BEARING_DEG, BIN_DIST = (240.0, 250.0), (1.9, 2.1)  # from the box's centre
 RUBBISH_X, RUBBISH_Y = (0.21, 0.32), (-0.18, 0.22)
 ARM_RADIUS = 0.035
 # ---------------------------------------------------------------- grip model
@@ -109,6 +115,25 @@ LIFT_ELBOW = 0.95  # ... with this share of it added at the elbow, so the forear
 LIFT_BACK = 0.17  # m the base steps back meanwhile (the swing carries the box ~0.13 m forward)
 _ARM_LINKS = ("shoulder_yaw_link", "elbow_link", "wrist_roll_link", "wrist_pitch_link",
               "wrist_yaw_link")
+
+
+def hug_pose(box_xy: tuple[float, float]) -> np.ndarray:
+    """Base pose (x, y, yaw) the expert hugs the box from: its -y side, facing +y (the box's
+    +y wall is flush with the high table)."""
+    return np.array([box_xy[0], box_xy[1] - BOX_HALF[1] - HUG_GAP, math.pi / 2])
+
+
+def carry_start_pose(box_xy: tuple[float, float]) -> np.ndarray:
+    """Base pose the expert backs off to with the lifted box before it turns to the bin."""
+    return hug_pose(box_xy) - np.array([0.0, 0.4, 0.0])
+
+
+def turn_to_bin(params: dict[str, Any]) -> float:
+    """Signed yaw (rad, left positive) the expert turns through at the carry's start."""
+    start = carry_start_pose(params["box"])
+    d = np.asarray(params["bin"]) - start[:2]
+    turn = math.atan2(d[1], d[0]) - start[2]
+    return (turn + math.pi) % (2 * math.pi) - math.pi
 
 
 def _box_geoms(half: np.ndarray, wall: float) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -260,8 +285,8 @@ class ComposedCleanup(Task):
             pieces.append({"kind": kind, "size": size, "x": x, "y": y,
                            "yaw": float(rng.uniform(-math.pi, math.pi)),
                            "mass": float(rng.uniform(0.01, 0.05))})
-        bearing = float(rng.uniform(math.radians(190), math.radians(300)))
-        dist = float(rng.uniform(1.6, 2.4))
+        bearing = math.radians(float(rng.uniform(*BIN_BEARING_DEG)))
+        dist = float(rng.uniform(*BIN_DIST))
         box = (BOX_X + float(rng.uniform(-0.02, 0.02)), BOX_Y - float(rng.uniform(0.0, 0.015)))
         start = (float(rng.uniform(-0.55, -0.45)), float(rng.uniform(-0.05, 0.05)),
                  float(rng.uniform(-0.1, 0.1)))
@@ -521,8 +546,8 @@ class ComposedCleanup(Task):
         self.sweep_y1 = by - 0.01 - fy
         # the box's +y wall is flush with the high table: hug it from its -y side (facing +y),
         # the forearms on its +-x walls
-        self.hug_base = np.array([bx, by - BOX_HALF[1] - HUG_GAP, math.pi / 2])
-        self.back_base = self.hug_base - np.array([0.0, 0.4, 0.0])
+        self.hug_base = hug_pose((bx, by))
+        self.back_base = carry_start_pose((bx, by))
         wing = np.array([-0.3, -1.4, 0.0, -0.5, 0.0, 0.0, 0.0])  # right arm out, above it all
         reach = ik.reach
         sweep_hi = ik.solve("left", [0.14, fy, z_sweep + 0.08],
