@@ -19,7 +19,7 @@ Scene (world frame, metres; all primitives; static except the rubbish and the bo
   2.0 +- 0.1 m from the box at a bearing of 245 +- 5 deg (away from the tables). It stands
   behind the robot when the carry begins, out of the head camera's view, so the way and the
   amount to turn must be the same in every episode: with the bearing drawn from 190-300 deg
-  the expert turned left in 73 % of episodes and right in 27 %, by 78-180 deg, a choice made on
+  the expert turned left in 73 % of episodes and right in 27 %, by 77-180 deg, a choice made on
   privileged state that no observation showed;
 - the robot starts 0.45-0.55 m back from the high table (its hands start below the table top),
   +-5 cm sideways, heading +-0.1 rad.
