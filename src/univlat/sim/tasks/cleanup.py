@@ -544,8 +544,7 @@ class ComposedCleanup(Task):
         fy = 0.17  # forearm line's lateral offset from the base during the sweep
         self.sweep_y0 = max(ys) + 0.07 - fy
         self.sweep_y1 = by - 0.01 - fy
-        # the box's +y wall is flush with the high table: hug it from its -y side (facing +y),
-        # the forearms on its +-x walls
+        # hug from the box's -y side, the forearms on its +-x walls
         self.hug_base = hug_pose((bx, by))
         self.back_base = carry_start_pose((bx, by))
         wing = np.array([-0.3, -1.4, 0.0, -0.5, 0.0, 0.0, 0.0])  # right arm out, above it all
