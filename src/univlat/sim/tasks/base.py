@@ -29,6 +29,22 @@ if TYPE_CHECKING:
 
 
 @dataclass
+class Latch:
+    """A condition that must hold continuously for `need` seconds."""
+
+    need: float
+    since: float | None = None
+
+    def update(self, ok: bool, t: float) -> bool:
+        if not ok:
+            self.since = None
+            return False
+        if self.since is None:
+            self.since = t
+        return t - self.since >= self.need - 1e-9
+
+
+@dataclass
 class TaskResult:
     success: bool
     stages: dict[str, bool] = field(default_factory=dict)  # scored stages, in order

@@ -24,13 +24,10 @@ Scene (world frame, metres; all primitives; static except the rubbish and the bo
 - the robot starts 0.45-0.55 m back from the high table (its hands start below the table top),
   +-5 cm sideways, heading +-0.1 rad.
 
-Grip model (an interpretation). The G1's rubber hands have no fingers, so the box is lifted by
-squeezing it between the forearms. MuJoCo's soft friction creeps under a sustained load, and a
-box squeezed with 30-40 N per side slid down the arms (measured, also with impratio 10 or the
-noslip solver). So while both arms press the box with >= 8 N (true contact force) for 0.2 s,
-a stiff spring-damper (1500 N/m, 40 N s/m per forearm, plus a rotational one) holds the box at
-its pose relative to each forearm, with the reaction applied to the forearm; it lets go as soon
-as either arm presses < 2.7 N. Any policy that squeezes with both arms gets the same grip.
+Grip model (an interpretation, `univlat.sim.tasks.forearm_grip`): the G1's fingerless hands
+lift the box by squeezing it between the forearms, and while both press it with >= 8 N (true
+contact force) for 0.2 s a stiff spring-damper holds it to them, until either presses < 2.7 N.
+Any policy that squeezes with both arms gets the same grip.
 
 Expert (privileged poses and contact forces, never the skin): a state machine. Raise the left
 forearm level over the table (the right arm held out to the side, above everything), walk in,
@@ -68,15 +65,16 @@ for 0.3 s. The reason names the first failure, else the first stage not reached.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import mujoco
 import numpy as np
 
 from univlat.sim.decoder import encode_command
-from univlat.sim.robot import JOINT_NAMES, nominal_pose
-from univlat.sim.tasks.base import Task, TaskResult
+from univlat.sim.robot import JOINT_NAMES
+from univlat.sim.tasks.arm_ik import ArmIK
+from univlat.sim.tasks.base import Latch, Task, TaskResult
+from univlat.sim.tasks.forearm_grip import ForearmGrip
 
 # ---------------------------------------------------------------- scene geometry (metres)
 HIGH_TOP = 0.89
@@ -92,9 +90,6 @@ BIN_R, BIN_H, BIN_WALL, BIN_SEGMENTS = 0.30, 0.60, 0.02, 12
 BIN_BEARING_DEG, BIN_DIST = (240.0, 250.0), (1.9, 2.1)  # from the box's centre
 RUBBISH_X, RUBBISH_Y = (0.21, 0.32), (-0.18, 0.22)
 ARM_RADIUS = 0.035
-# ---------------------------------------------------------------- grip model
-GRIP_N = 8.0  # N each arm must press for the grip to engage (released below GRIP_N / 3)
-GRIP_KP, GRIP_KD = 1500.0, 40.0  # per forearm: N/m, N s/m (x 0.02 m^2 for the rotation)
 # ---------------------------------------------------------------- verdict thresholds
 LOST_BELOW = HIGH_TOP - 0.10
 LIFT_CLEAR = 0.04
@@ -163,100 +158,7 @@ def _add_table(spec: mujoco.MjSpec, name: str, xs: tuple[float, float], ys: tupl
                            size=[0.02, 0.02, leg], rgba=rgba)
 
 
-# ---------------------------------------------------------------- arm inverse kinematics
-_SHOULDER_ELBOW = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow")
-
-
-class ArmIK:
-    """Arm joint offsets that put the forearm line (elbow origin -> hand tip) where wanted.
-
-    Solved on a scratch MjData with the base at the origin, so targets are in the base frame
-    (x forward, y left, z up from the floor). Only shoulder and elbow move; wrists stay nominal.
-    """
-
-    def __init__(self, model: mujoco.MjModel) -> None:
-        self.model = model
-        self.data = mujoco.MjData(model)
-        self.q0 = nominal_pose()
-        self._qadr = np.array([model.jnt_qposadr[model.joint(n).id] for n in JOINT_NAMES])
-        self.base = [model.jnt_qposadr[model.joint(n).id] for n in ("base_x", "base_y",
-                                                                    "base_yaw")]
-        self.sides = {}
-        for side in ("left", "right"):
-            idx = [JOINT_NAMES.index(f"{side}_{j}_joint") for j in _SHOULDER_ELBOW]
-            dofs = [model.jnt_dofadr[model.joint(JOINT_NAMES[i]).id] for i in idx]
-            hand = model.geom(f"{side}_hand_collision").id
-            ends = [model.geom_pos[hand] + sgn * self._axis(hand) * model.geom_size[hand][1]
-                    for sgn in (1, -1)]
-            tip = max(ends, key=np.linalg.norm)  # the end away from the wrist
-            lo = model.jnt_range[[model.joint(JOINT_NAMES[i]).id for i in idx], 0]
-            hi = model.jnt_range[[model.joint(JOINT_NAMES[i]).id for i in idx], 1]
-            self.sides[side] = dict(idx=np.array(idx), dofs=np.array(dofs),
-                                    elbow=model.body(f"{side}_elbow_link").id,
-                                    hand=model.body(f"{side}_wrist_yaw_link").id,
-                                    tip=tip, lo=lo, hi=hi)
-        self.reach = self._reach()
-
-    def _reach(self) -> float:
-        """Elbow-origin to hand-tip distance (the same for any arm pose: wrists are fixed)."""
-        s, d = self.sides["left"], self.data
-        d.qpos[self._qadr] = self.q0
-        mujoco.mj_kinematics(self.model, d)
-        tip = d.xpos[s["hand"]] + d.xmat[s["hand"]].reshape(3, 3) @ s["tip"]
-        return float(np.linalg.norm(tip - d.xpos[s["elbow"]]))
-
-    def _axis(self, geom: int) -> np.ndarray:
-        rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, self.model.geom_quat[geom])
-        return rot.reshape(3, 3)[:, 2]
-
-    def solve(self, side: str, elbow: np.ndarray, tip: np.ndarray, seed: np.ndarray | None = None,
-              iters: int = 80) -> np.ndarray:
-        """(7,) offsets from the nominal arm pose (wrists 0) that best reach the two points."""
-        s, m, d = self.sides[side], self.model, self.data
-        q = self.q0.copy()
-        if seed is not None:
-            q[s["idx"]] += seed[:4]
-        d.qpos[:] = 0
-        d.qpos[self.base] = 0
-        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        for _ in range(iters):
-            d.qpos[self._qadr] = q
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            p_e = d.xpos[s["elbow"]].copy()
-            p_t = d.xpos[s["hand"]] + d.xmat[s["hand"]].reshape(3, 3) @ s["tip"]
-            err = np.concatenate([np.asarray(elbow) - p_e, np.asarray(tip) - p_t])
-            mujoco.mj_jac(m, d, jp, jr, p_e, s["elbow"])
-            j_e = jp[:, s["dofs"]].copy()
-            mujoco.mj_jac(m, d, jp, jr, p_t, s["hand"])
-            j_t = jp[:, s["dofs"]].copy()
-            jac = np.vstack([j_e, 2.0 * j_t])
-            err[3:] *= 2.0  # the hand tip matters more than the elbow
-            dq = np.linalg.solve(jac.T @ jac + 1e-3 * np.eye(4), jac.T @ err)
-            q[s["idx"]] = np.clip(q[s["idx"]] + np.clip(dq, -0.2, 0.2), s["lo"], s["hi"])
-        out = np.zeros(7)
-        out[:4] = q[s["idx"]] - self.q0[s["idx"]]
-        return out
-
-
 # ---------------------------------------------------------------- the task
-@dataclass
-class _Latch:
-    """A condition that must hold continuously for `need` seconds."""
-
-    need: float
-    since: float | None = None
-
-    def update(self, ok: bool, t: float) -> bool:
-        if not ok:
-            self.since = None
-            return False
-        if self.since is None:
-            self.since = t
-        return t - self.since >= self.need - 1e-9
-
-
 class ComposedCleanup(Task):
     name = "cleanup"
     instruction = ("Sweep the garbage from the high table into the storage box on the adjacent "
@@ -351,19 +253,18 @@ class ComposedCleanup(Task):
         self.bin_xy = np.array(params["bin"])
         self.stages = {k: False for k in self.stage_names}
         self.stage_time: dict[str, float] = {}
-        self._lift = _Latch(HOLD_S)
-        self._settle = _Latch(SETTLE_S)
-        self._lost = _Latch(FAIL_S)
-        self._fallen = _Latch(FAIL_S)
+        self._lift = Latch(HOLD_S)
+        self._settle = Latch(SETTLE_S)
+        self._lost = Latch(FAIL_S)
+        self._fallen = Latch(FAIL_S)
         self.ever_lost = False
         self.success = False
         self.failure = ""
         self.max_in_box = 0
         self.max_box_lift = 0.0
         self._expert_ready = False
-        self.forearms = [m.body(f"{side}_elbow_link").id for side in ("left", "right")]
-        self.grip: dict[int, tuple[np.ndarray, np.ndarray]] | None = None
-        self._grip_on = _Latch(0.2)
+        self.grip = ForearmGrip(self.box, [m.body(f"{side}_elbow_link").id
+                                           for side in ("left", "right")])
 
     # ------------------------------------------------------------ privileged geometry
     def _box_frame(self, env) -> tuple[np.ndarray, np.ndarray]:
@@ -418,52 +319,12 @@ class ComposedCleanup(Task):
 
     # ------------------------------------------------------------ grip model
     def before_physics_step(self, env) -> None:
-        """While both arms squeeze the box, hold it in their frames with a stiff spring."""
-        if self.grip is None:
-            return
-        m, d = env.model, env.data
-        box = self.box
-        d.xfrc_applied[box] = 0
-        for arm, (rel_p, rel_q) in self.grip.items():
-            pa, ra = d.xpos[arm], d.xmat[arm].reshape(3, 3)
-            target = pa + ra @ rel_p
-            vel = np.zeros(6)
-            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, box, vel, 0)
-            varm = np.zeros(6)
-            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, arm, varm, 0)
-            f = GRIP_KP * (target - d.xpos[box]) - GRIP_KD * (vel[3:] - varm[3:])
-            qt = np.zeros(4)
-            mujoco.mju_mulQuat(qt, d.xquat[arm], rel_q)
-            qinv, qerr, rv = np.zeros(4), np.zeros(4), np.zeros(3)
-            mujoco.mju_negQuat(qinv, d.xquat[box])
-            mujoco.mju_mulQuat(qerr, qt, qinv)
-            mujoco.mju_quat2Vel(rv, qerr, 1.0)
-            tau = 0.02 * (GRIP_KP * rv - GRIP_KD * (vel[:3] - varm[:3]))
-            d.xfrc_applied[box, :3] += f
-            d.xfrc_applied[box, 3:] += tau
-            d.xfrc_applied[arm, :3] = -f  # the arm carries what it holds
-            d.xfrc_applied[arm, 3:] = -tau - np.cross(d.xpos[box] - pa, f)
-
-    def _update_grip(self, env) -> None:
-        left, right, _ = self._box_contacts(env)
-        d = env.data
-        if self.grip is None:
-            if self._grip_on.update(left >= GRIP_N and right >= GRIP_N, env.time):
-                self.grip = {}
-                for arm in self.forearms:
-                    ra = d.xmat[arm].reshape(3, 3)
-                    rel_p = ra.T @ (d.xpos[self.box] - d.xpos[arm])
-                    qinv, rel_q = np.zeros(4), np.zeros(4)
-                    mujoco.mju_negQuat(qinv, d.xquat[arm])
-                    mujoco.mju_mulQuat(rel_q, qinv, d.xquat[self.box])
-                    self.grip[arm] = (rel_p, rel_q)
-        elif min(left, right) < GRIP_N / 3:
-            self.grip = None
-            d.xfrc_applied[[self.box, *self.forearms]] = 0
+        self.grip.apply(env)
 
     # ------------------------------------------------------------ verdict bookkeeping
     def after_control_step(self, env) -> None:
-        self._update_grip(env)
+        left, right, _ = self._box_contacts(env)
+        self.grip.update(env, left, right)
         t, d = env.time, env.data
         pos = [d.xpos[b].copy() for b in self.pieces]
         in_box = [self.in_box(env, p) for p in pos]
