@@ -79,3 +79,13 @@ def test_presets_train_their_heads_with_the_fan_in_init():
 def test_projector_init_is_checked():
     with pytest.raises(ConfigError, match="projector_init"):
         tiny_config("no_tactile", **{"head.projector_init": "xavier"}).validate()
+
+
+@pytest.mark.parametrize("init, std", [("gr00t", 0.02), ("fan_in", 1.0)])
+def test_position_embedding_init_follows_the_projector_init(init, std):
+    """Upstream's action heads draw the action tokens' position embedding from N(0, 0.02);
+    `projector_init = "gr00t"` promises upstream's init, so it must too."""
+    torch.manual_seed(0)
+    cfg = tiny_config("no_tactile", **{"head.projector_init": init})
+    weight = UniVLaTPolicy(cfg).action_head.position_embedding.weight
+    assert float(weight.detach().std()) == pytest.approx(std, rel=0.1)

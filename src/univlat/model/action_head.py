@@ -31,8 +31,12 @@ class FlowMatchingActionHead(nn.Module):
         self.action_encoder = MultiEmbodimentActionEncoder(cfg.max_action_dim, W, E, init)
         self.action_decoder = CategorySpecificMLP(E, cfg.output_dim, cfg.hidden_size,
                                                   cfg.max_action_dim, init)
-        if cfg.add_pos_embed:  # (initialised N(0, 1); a released checkpoint overwrites it)
+        if cfg.add_pos_embed:  # a released checkpoint overwrites either init
+            # N(0, 1), PyTorch's default, which every from-scratch result in BENCHMARKS.md was
+            # trained with; with upstream's projector init, upstream's N(0, 0.02) as well
             self.position_embedding = nn.Embedding(cfg.max_seq_len, W)
+            if init == "gr00t":
+                nn.init.normal_(self.position_embedding.weight, std=0.02)
         self.vlln = nn.LayerNorm(cfg.backbone_embedding_dim) if cfg.use_vlln else nn.Identity()
         self.vl_self_attention = (VLSelfAttention(cfg) if cfg.vl_self_attention_layers > 0
                                   else nn.Identity())
