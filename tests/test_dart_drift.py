@@ -12,9 +12,10 @@ from univlat.sim.rollout import DartExpertController
 from univlat.tactile.layout import jq_garment
 
 
-def _fake_env(token: np.ndarray, weights=None) -> SimpleNamespace:
-    return SimpleNamespace(task=SimpleNamespace(expert=lambda env: token,
-                                                dart_weights=lambda env: weights))
+def _fake_env(token: np.ndarray, weights=None, push=None) -> SimpleNamespace:
+    return SimpleNamespace(task=SimpleNamespace(
+        expert=lambda env: token, dart_weights=lambda env: weights,
+        dart_push=push or (lambda env, command, rng: command)))
 
 
 def test_dart_records_the_clean_decision_and_executes_noise_of_the_asked_std():
@@ -51,6 +52,30 @@ def test_dart_noise_goes_only_where_the_task_lets_it():
     assert diffs[:, 3:].std() > 0.05
     weights[:] = 0.0  # the task's phase changed: no noise from this step on
     assert np.allclose(token_to_command(ctrl(env, {})), token_to_command(token), atol=1e-6)
+
+
+def test_the_task_push_is_what_is_executed_and_the_label_stays_clean():
+    """`Task.dart_push` gets the noised command and the recording's rng; what it returns is
+    executed, while the recorded label is still the expert's own decision."""
+    token = encode_command(base_velocity=(0.1, 0.0, 0.0))
+    seen = []
+
+    def push(env, command, rng):
+        seen.append((command.copy(), rng))
+        pushed = command.copy()
+        pushed[2] = 0.5  # a yaw rate the expert did not ask for
+        return pushed
+
+    env = _fake_env(token, push=push)
+    ctrl = DartExpertController(sigma=0.01, tau=0.5)
+    ctrl.reset(env, seed=0)
+    executed = token_to_command(ctrl(env, {}))
+    np.testing.assert_array_equal(ctrl.label, token)
+    assert executed[2] == pytest.approx(0.5, abs=1e-5)
+    noised, rng = seen[0]
+    assert rng is ctrl.rng  # the push draws from the recording's seeded stream
+    np.testing.assert_allclose(np.delete(executed, 2), np.delete(noised, 2), atol=1e-5)
+    assert 0 < np.abs(noised - token_to_command(token)).max() < 0.1  # it got the noised one
 
 
 def test_dart_noise_is_reproducible_per_episode_seed():
@@ -116,7 +141,7 @@ class _CountingEnv:
     def __init__(self, token):
         self.task = SimpleNamespace(
             expert=lambda env: token, dart_weights=lambda env: None, done=lambda env: False,
-            name="counting", instruction="",
+            dart_push=lambda env, command, rng: command, name="counting", instruction="",
             evaluate=lambda env: SimpleNamespace(success=True, stage_score=1.0, reason="ok"))
         self.layout = jq_garment()
         self.step_index, self.skin_times, self.skin_frames = 0, [0.0], [{}]

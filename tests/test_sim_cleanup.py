@@ -11,9 +11,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from univlat.sim.decoder import encode_command
+from univlat.sim.decoder import BASE_SCALE, encode_command, token_to_command
 from univlat.sim.env import G1SkinEnv, SimSettings
-from univlat.sim.rollout import ExpertController, run_episode, trivial_controllers
+from univlat.sim.rollout import (
+    DartExpertController,
+    ExpertController,
+    run_episode,
+    trivial_controllers,
+)
 from univlat.sim.tasks import make_task
 from univlat.sim.tasks.cleanup import BIN_R, ComposedCleanup, turn_to_bin
 
@@ -114,3 +119,58 @@ def test_box_put_in_the_bin_without_the_stages_is_no_success(env: G1SkinEnv) -> 
     r = task.evaluate(env)
     assert not r.success and r.stage_score == 0.0
     assert r.reason.startswith("sweep")
+
+
+def test_the_overturn_is_off_unless_asked() -> None:
+    """The profile's recording is the plain DART one: without `overturn` the push leaves the
+    noised command alone in every phase, the walk included."""
+    task = ComposedCleanup()
+    assert task.overturn is None
+    command = np.linspace(-0.5, 0.5, 20)
+    for phase in ("turn", "walk", "align"):
+        task.phase = phase
+        assert task.dart_push(None, command, np.random.default_rng(0)) is command
+
+
+class _Recorder(DartExpertController):
+    """DART expert that keeps, per control step, the phase, the label and what it executed."""
+
+    def __call__(self, env, obs):
+        executed = super().__call__(env, obs)
+        self.steps.append((env.task.phase, env.time, token_to_command(self.label),
+                           token_to_command(executed), env.base_pose()[2]))
+        return executed
+
+    def reset(self, env, seed):
+        super().reset(env, seed)
+        self.steps = []
+
+
+def test_an_overturn_turns_on_after_the_stop_and_the_labels_turn_back(env: G1SkinEnv) -> None:
+    """With `overturn`, a pause after the expert has stopped turning to the bin, what is
+    executed turns on at the drawn rate for the drawn time while the labels turn back (the
+    correction a policy that starts turning again needs); the expert still succeeds."""
+    pause, overrun, rate = 0.5, 1.5, 0.3
+    env.task.overturn = (1.0, (pause, pause), (overrun, overrun), (rate, rate))
+    try:
+        ctrl = _Recorder(sigma=0.02)
+        result = run_episode(env, ctrl, 0).result
+    finally:
+        del env.task.overturn  # back to the class's None for the other tests
+    assert result.success, result.reason
+    walk = [s for s in ctrl.steps if s[0] == "walk"]
+    start = walk[0][1] + pause
+    paused = [s for s in walk if s[1] < start - 1e-9]
+    pushed = [s for s in walk if start - 1e-9 <= s[1] < start + overrun - 1e-9]
+    assert len(paused) == round(pause * 50) and len(pushed) == round(overrun * 50)
+    for _, _, label, executed, _ in paused:  # the pause: the expert's own walk, noised
+        np.testing.assert_allclose(executed, label, atol=0.1)
+    wz = rate / BASE_SCALE[2]
+    for _, _, label, executed, _ in pushed:
+        assert executed[2] == pytest.approx(wz, abs=1e-4)
+        np.testing.assert_allclose(np.delete(executed, 2), np.delete(label, 2), atol=0.1)
+    assert pushed[-1][2][2] < 0  # by the end of the overturn the label turns back (right)
+    yaw = np.unwrap([s[4] for s in ctrl.steps])
+    i, j = ctrl.steps.index(walk[0]), ctrl.steps.index(pushed[0])
+    assert yaw[i:].max() - yaw[j] > 0.6 * rate * overrun  # it did turn past the bin's heading
+    assert abs(yaw[-1] - yaw[i]) < 0.15  # and came back to it

@@ -64,7 +64,8 @@ class DartExpertController:
     velocity, waist, arms; each in [-1, 1]), stationary std `sigma`, correlation time `tau`:
     slow drifts like a policy's, not white jitter the 40 ms joint filter would average away.
     Seeded by the episode, so a recording is reproducible. `label` is the token to record.
-    The task may keep the noise off parts of the command or phases (`Task.dart_weights`)."""
+    The task may keep the noise off parts of the command or phases (`Task.dart_weights`) and
+    push what is executed along a known policy error (`Task.dart_push`)."""
 
     def __init__(self, sigma: float = 0.05, tau: float = 0.5, control_dt: float = 0.02) -> None:
         if sigma < 0 or tau <= 0:
@@ -84,7 +85,8 @@ class DartExpertController:
             self.rng.standard_normal(COMMAND_DIM)
         weights = env.task.dart_weights(env)  # the task's say on where noise may go now
         noise = self.noise if weights is None else self.noise * weights
-        return command_to_token(token_to_command(self.label) + noise)
+        command = env.task.dart_push(env, token_to_command(self.label) + noise, self.rng)
+        return command_to_token(command)
 
 
 class ConstantController:

@@ -100,6 +100,14 @@ class Task(ABC):
         keeps the noise out of that phase, where it would only teach failed demonstrations."""
         return None
 
+    def dart_push(self, env: G1SkinEnv, command: np.ndarray, rng: np.random.Generator
+                  ) -> np.ndarray:
+        """What a DART recording executes now, given the expert's noised (20,) command: a task
+        may push it along an error its trained policies are known to make, beyond what small
+        noise reaches, so that the demonstrations hold the expert's correction (the label
+        stays the expert's clean decision). `rng` is the recording's. Default: unchanged."""
+        return command
+
     def demonstration_task(self) -> Task:
         """The task as demonstrations are recorded on it (default: the same task). A task whose
         evaluation is wider than its demonstrations (Hugging: one participant demonstrated,
