@@ -156,7 +156,8 @@ def test_medium_profile_is_all_tasks_with_a_spread_and_the_ablations():
     assert {c.task for c in abl} == {"sweeping", "backtap"} and len(abl) == 2 * 3
     assert len(s.cells) == 34 and all(c.episodes == 10 for c in s.cells)
     assert (s.demos, s.batch_size) == (20, 16)
-    assert s.steps_for("backtap") == 3600 and s.steps_for("basket") == 7200
+    assert {t: s.steps_for(t) for t in E.ALL_TASKS} == {
+        "backtap": 3600, "basket": 7200, "hugging": 7200, "sweeping": 14400, "cleanup": 14400}
     # an interrupted run has the whole main table before any spread or ablation cell
     assert s.cells[:20] == tuple(main)
 

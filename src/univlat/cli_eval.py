@@ -114,8 +114,8 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     e.add_argument("--profile", default="quick", choices=["quick", "medium", "full"],
                    help="quick: Back-Tap, 3 variants, 10 rollouts (CPU, ~16 min); medium: 5 "
                    "tasks x 4 variants x 10, a second seed on Back-Tap and Basket, the "
-                   "ablations on Back-Tap and Sweeping; Back-Tap 3600 steps, the others 7200 "
-                   "(about 6 h on 2 CPU cores, resumable); "
+                   "ablations on Back-Tap and Sweeping; Back-Tap 3600 steps, Basket and Hugging "
+                   "7200, Sweeping and Cleanup 14400 (about 8 h on 2 CPU cores, resumable); "
                    "full: the paper's matrix (5 tasks x 4 variants x 20, ablations x 10, DP "
                    "baseline; for a GPU box)")
     e.add_argument("--out", default="runs/experiment", help="output directory (resumes)")

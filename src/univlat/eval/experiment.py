@@ -48,6 +48,14 @@ ALL_TASKS = ("backtap", "sweeping", "basket", "hugging", "cleanup")
 #: `HumanRobotHugging.dart_weights`): without it a policy's raised arms run off the ring
 PROFILE_DART = {"sweeping": 0.02, "cleanup": 0.02, "hugging": 0.1}
 
+#: Training steps of the medium profile per task: Back-Tap learns in 3600; Basket and Hugging
+#: take 7200; Sweeping and Cleanup 14 400, where twice the training lowers Cleanup's action
+#: loss by about a third and takes it past the lift (3-5 of 10 rollouts against 0 of 40), and
+#: raises Sweeping's stage score for the tactile variants without visual targets (0.40 to
+#: 0.57, 0.28 to 0.50; BENCHMARKS.md, "Cleanup at twice the training", "Why Sweeping fails at
+#: the medium scale")
+MEDIUM_STEPS = {"backtap": 3600, "sweeping": 14400, "cleanup": 14400}
+
 
 @dataclass(frozen=True)
 class Cell:
@@ -106,16 +114,17 @@ class ExperimentSettings:
         Back-Tap and Basket (the spread: Basket is the contact task whose variants differ at
         this scale; Sweeping's all score 0-1/10), and the three ablations on Sweeping and
         Back-Tap as in the paper:
-        about six hours on 2 CPU cores, resumable at every stage. Ordered so that an
+        about eight hours on 2 CPU cores, resumable at every stage. Ordered so that an
         interrupted run has the main table first: main cells, then the spread, then the
-        ablations. Back-Tap trains 3600 steps, the contact tasks 7200; Sweeping's, Hugging's
-        and Cleanup's demonstrations are DART recordings (`PROFILE_DART`)."""
+        ablations. Back-Tap trains 3600 steps, Basket and Hugging 7200, Sweeping and Cleanup
+        14 400 (`MEDIUM_STEPS`); Sweeping's, Hugging's and Cleanup's demonstrations are DART
+        recordings (`PROFILE_DART`)."""
         cells = [Cell(t, v, s, episodes) for t in tasks for v in MAIN_VARIANTS for s in seeds]
         cells += [Cell(t, v, spread_seed, episodes) for t in spread_tasks if t in tasks
                   for v in MAIN_VARIANTS if spread_seed not in seeds]
         cells += [Cell(t, v, s, episodes) for t in ("sweeping", "backtap") if t in tasks
                   for v in ABLATION_VARIANTS if v not in MAIN_VARIANTS for s in seeds]
-        base = {"demos": 20, "steps": 7200, "task_steps": {"backtap": 3600}, "batch_size": 16,
+        base = {"demos": 20, "steps": 7200, "task_steps": dict(MEDIUM_STEPS), "batch_size": 16,
                 "task_dart": dict(PROFILE_DART)}
         return cls(cells=tuple(cells), **{**base, **kw})
 
