@@ -7,7 +7,7 @@ import json
 import pytest
 
 from univlat.eval.results import ResultsLog, read_results
-from univlat.eval.stats import format_rate, stage_score, wilson_interval
+from univlat.eval.stats import format_rate, mean_rate_interval, stage_score, wilson_interval
 from univlat.eval.tables import (
     ablation_table,
     seed_table,
@@ -26,6 +26,31 @@ from univlat.eval.tables import (
 def test_wilson_interval_by_hand(k, n, lo, hi):
     low, high = wilson_interval(k, n)
     assert low == pytest.approx(lo, abs=1e-4) and high == pytest.approx(hi, abs=1e-4)
+
+
+def test_the_average_interval_is_around_the_mean_of_the_task_rates():
+    """Avg. is the mean of per-task rates. With as many rollouts per task its interval is the
+    pooled rollouts'; with a task on two seeds (20 rollouts) beside one on one (10) the pooled
+    rate (21/30 = 70 %) is not that mean (55 %), and the interval must be around the mean:
+    Wilson at the effective count 2^2 / (1/20 + 1/10) = 26.7, by hand."""
+    mean, lo, hi = mean_rate_interval([(8, 10), (7, 10)])
+    assert mean == pytest.approx(0.75)
+    assert (lo, hi) == pytest.approx(wilson_interval(15, 20))
+    mean, lo, hi = mean_rate_interval([(20, 20), (1, 10)])
+    assert mean == pytest.approx(0.55)
+    assert lo == pytest.approx(0.3671, abs=1e-4) and hi == pytest.approx(0.7204, abs=1e-4)
+    pooled = wilson_interval(21, 30)
+    assert pooled[0] > lo + 0.1  # the pooled interval sits on 70 %, not on the mean
+    table = success_table([{"task": t, "variant": "univlat", "seed": s, "episode": i,
+                            "success": ok} for t, s, n, k in (("backtap", 42, 10, 10),
+                                                             ("backtap", 43, 10, 10),
+                                                             ("basket", 42, 10, 1))
+                           for i in range(n) for ok in [i < k]])
+    assert "| **Avg.** | 55.0 % (N=30) [37-72] |" in table
+    with pytest.raises(ValueError, match="no cell"):
+        mean_rate_interval([(0, 0)])
+    with pytest.raises(ValueError, match="0 <= successes <= n, got 11 of 10"):
+        mean_rate_interval([(11, 10)])
 
 
 def test_wilson_edge_cases_and_format():

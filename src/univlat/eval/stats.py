@@ -13,8 +13,9 @@ from collections.abc import Iterable, Mapping
 Z95 = 1.959963984540054  # two-sided 95 %
 
 
-def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """(low, high) of the Wilson score interval for `successes` of `n` trials."""
+def wilson_interval(successes: float, n: float, z: float = Z95) -> tuple[float, float]:
+    """(low, high) of the Wilson score interval for `successes` of `n` trials (an effective,
+    non-integer count works alike)."""
     if n < 0 or not 0 <= successes <= max(n, 0):
         raise ValueError(f"wilson_interval: expected 0 <= successes <= n, got {successes} of {n}")
     if n == 0:
@@ -24,6 +25,25 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mean_rate_interval(cells: Iterable[tuple[int, int]], z: float = Z95
+                       ) -> tuple[float, float, float]:
+    """(mean, low, high): the equal-weight mean of per-cell rates (the paper averages its tasks
+    so) and a Wilson interval around it, at the effective count K^2 / sum_i 1/n_i of K cells
+    (the variance of the mean when the cells' rates are alike). With equal n_i that count is
+    the pooled one and the interval is the pooled rollouts'; with unequal n_i the pooled
+    interval is centred on the pooled rate, not on the mean it is printed beside."""
+    cells = [(k, n) for k, n in cells if n > 0]
+    if not cells:
+        raise ValueError("mean_rate_interval: no cell with rollouts")
+    for k, n in cells:
+        if not 0 <= k <= n:
+            raise ValueError(f"mean_rate_interval: expected 0 <= successes <= n, got {k} of {n}")
+    mean = sum(k / n for k, n in cells) / len(cells)
+    n_eff = len(cells) ** 2 / sum(1 / n for _, n in cells)
+    lo, hi = wilson_interval(mean * n_eff, n_eff, z)
+    return mean, lo, hi
 
 
 def format_rate(successes: int, n: int) -> str:

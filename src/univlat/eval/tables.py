@@ -1,8 +1,8 @@
 """The paper's tables from rollout records, each rate with its count and 95 % Wilson interval.
 
 - `success_table`: task x variant, then Avg. and Avg. w/o Back-Tap (the mean of per-task rates,
-  as the paper averages; the interval is Wilson's on the pooled rollouts, which is the interval
-  of that mean when every task has the same number of rollouts);
+  as the paper averages; the interval is Wilson's around that mean at the tasks' effective
+  count, `stats.mean_rate_interval`, the pooled rollouts' when every task has as many);
 - `ablation_table`: variant x (Sweeping, Back-Tap, Avg.), Full Uni-VLaT on the ablations'
   training seeds only, so that every row compares the same draws;
 - `seed_table`: each task x variant trained on more than one seed, per seed and pooled (the
@@ -18,7 +18,7 @@ from collections import defaultdict
 from collections.abc import Iterable
 from typing import Any
 
-from univlat.eval.stats import format_rate, stage_score, wilson_interval
+from univlat.eval.stats import format_rate, mean_rate_interval, stage_score
 
 TASK_ORDER = ("backtap", "sweeping", "basket", "hugging", "cleanup")
 TASK_TITLES = {"backtap": "Back-Tap Walking", "sweeping": "Table Sweeping",
@@ -58,9 +58,8 @@ def _average_cell(cells: list[tuple[int, int]]) -> str:
     cells = [c for c in cells if c[1] > 0]
     if not cells:
         return "-"
-    mean = sum(k / n for k, n in cells) / len(cells)
-    k, n = sum(c[0] for c in cells), sum(c[1] for c in cells)
-    lo, hi = wilson_interval(k, n)
+    mean, lo, hi = mean_rate_interval(cells)
+    n = sum(c[1] for c in cells)
     return f"{100 * mean:.1f} % (N={n}) [{100 * lo:.0f}-{100 * hi:.0f}]"
 
 
