@@ -82,6 +82,15 @@ class Handover:
         return token
 
 
+def turned_after(rec: Any, handed_at: float | None) -> float | None:
+    """Degrees the base turned (unwrapped, left positive) from the handover to the end."""
+    if handed_at is None or not len(rec.base_poses):
+        return None
+    yaw = np.unwrap(np.asarray(rec.base_poses, float)[:, 2])
+    i = min(round(handed_at * 50), len(yaw) - 1)
+    return round(float(np.degrees(yaw[-1] - yaw[i])), 1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("checkpoint")
@@ -112,11 +121,14 @@ def main() -> None:
     env = G1SkinEnv(task, SimSettings())
     wins = 0
     for seed in args.seeds:
-        result = run_episode(env, ctrl, seed).result
+        rec = run_episode(env, ctrl, seed)
+        result = rec.result
         wins += result.success
         print(json.dumps({"seed": seed, "until": args.until, "handed_at": ctrl.handed_at,
                           "success": result.success, "reason": result.reason,
-                          "stages": result.stages, "metrics": result.metrics}), flush=True)
+                          "stages": result.stages, "metrics": result.metrics,
+                          "turned_after_handover_deg": turned_after(rec, ctrl.handed_at)}),
+              flush=True)
     where = f"{args.at_time} s" if args.at_time is not None else f"the expert's {args.until!r}"
     print(f"{wins}/{len(args.seeds)} successful, handed over at {where}")
     if args.trace is not None:
