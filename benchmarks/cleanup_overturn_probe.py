@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+from dataclasses import asdict
 from pathlib import Path
 
 
@@ -45,10 +46,10 @@ def main() -> None:
 
     from univlat.eval.experiment import Cell, ExperimentSettings, run_experiment
     from univlat.sim.tasks.cleanup import ComposedCleanup
+    from univlat.sim.tasks.overturn import Overturn
 
-    overturn = (args.share, tuple(args.pause), tuple(args.overrun), tuple(args.rate))
-    setting = {"share": args.share, "pause_s": list(args.pause),
-               "overrun_s": list(args.overrun), "rate_rad_s": list(args.rate)}
+    overturn = Overturn(args.share, tuple(args.pause), tuple(args.overrun), tuple(args.rate))
+    setting = json.loads(json.dumps(asdict(overturn)))  # as overturn.json holds it
     marker = args.out / "overturn.json"
     if (args.out / "data" / "cleanup").exists():
         held = json.loads(marker.read_text()) if marker.is_file() else None

@@ -86,8 +86,10 @@ def turned_after(rec: Any, handed_at: float | None) -> float | None:
     """Degrees the base turned (unwrapped, left positive) from the handover to the end."""
     if handed_at is None or not len(rec.base_poses):
         return None
+    from univlat.sim.env import CONTROL_HZ  # the poses are one per control step
+
     yaw = np.unwrap(np.asarray(rec.base_poses, float)[:, 2])
-    i = min(round(handed_at * 50), len(yaw) - 1)
+    i = min(round(handed_at * CONTROL_HZ), len(yaw) - 1)
     return round(float(np.degrees(yaw[-1] - yaw[i])), 1)
 
 

@@ -21,6 +21,7 @@ from univlat.sim.rollout import (
 )
 from univlat.sim.tasks import make_task
 from univlat.sim.tasks.cleanup import BIN_R, ComposedCleanup, turn_to_bin
+from univlat.sim.tasks.overturn import Overturn
 
 EXPERT_SEEDS = range(4)
 TRIVIAL_SEEDS = {"stand": (0,), "walk": (0,), "random": (0,)}
@@ -151,7 +152,7 @@ def test_an_overturn_turns_on_after_the_stop_and_the_labels_turn_back(env: G1Ski
     executed turns on at the drawn rate for the drawn time while the labels turn back (the
     correction a policy that starts turning again needs); the expert still succeeds."""
     pause, overrun, rate = 0.5, 1.5, 0.3
-    env.task.overturn = (1.0, (pause, pause), (overrun, overrun), (rate, rate))
+    env.task.overturn = Overturn(1.0, (pause, pause), (overrun, overrun), (rate, rate))
     try:
         ctrl = _Recorder(sigma=0.02)
         result = run_episode(env, ctrl, 0).result

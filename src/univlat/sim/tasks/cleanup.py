@@ -75,6 +75,7 @@ from univlat.sim.robot import JOINT_NAMES
 from univlat.sim.tasks.arm_ik import ArmIK
 from univlat.sim.tasks.base import Latch, Task, TaskResult
 from univlat.sim.tasks.forearm_grip import ForearmGrip
+from univlat.sim.tasks.overturn import Overturn
 
 # ---------------------------------------------------------------- scene geometry (metres)
 HIGH_TOP = 0.89
@@ -167,14 +168,9 @@ class ComposedCleanup(Task):
     duration_s = 180.0
     execute_tokens = 8  # with decisions held 16 tokens the two-arm lift never holds the box
     stage_names = ("sweep", "lift", "carry")
-    #: DART recordings only: (share of episodes, pause, overrun, rate), each (min, max) in s
-    #: or rad/s. In that share, a drawn pause after the expert has stopped turning to the
-    #: bin, what is executed turns on the same way at a drawn rate for a drawn time, and the
-    #: labels are the expert's way back: trained policies stop at the bin's heading, then
-    #: start turning again and spin on (BENCHMARKS.md, "Cleanup: a turn that starts again").
-    #: None: off, the recording of the profile's reference row.
-    overturn: tuple[float, tuple[float, float], tuple[float, float], tuple[float, float]] \
-        | None = None
+    #: DART recordings only: the turn to the bin runs on past its heading in some episodes,
+    #: the labels turning back (`Overturn`). None: off, the profile's recording.
+    overturn: Overturn | None = None
 
     # ------------------------------------------------------------ randomisation and scene
     def sample(self, rng: np.random.Generator) -> dict[str, Any]:
@@ -444,8 +440,7 @@ class ComposedCleanup(Task):
         self.poses = {"sweep_hi": (sweep_hi, wing),
                       "sweep_lo": (sweep_lo, wing), **{k: tuple(v) for k, v in poses.items()}}
         self.phase = "approach"
-        self.overturn_at: tuple[float, float] | None = None  # `overturn`: drawn at the walk
-        self.overturn_rate = 0.0
+        self.overturn_plan: tuple[float, float, float] | None = None  # drawn at the walk
         self.passes = 1
         self.fy = fy
         self.phase_t = env.time
@@ -455,18 +450,13 @@ class ComposedCleanup(Task):
     def dart_push(self, env, command: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         if self.overturn is None or self.phase != "walk":
             return command
-        if self.overturn_at is None:  # the walk's first step: this episode's overturn
-            share, pause, overrun, rate = self.overturn
-            start = env.time + float(rng.uniform(*pause))
-            end = start + float(rng.uniform(*overrun))
-            self.overturn_at = (start, end) if rng.random() < share else (math.inf, math.inf)
-            self.overturn_rate = math.copysign(float(rng.uniform(*rate)),
-                                               turn_to_bin(self.params))
-        start, end = self.overturn_at
+        if self.overturn_plan is None:  # the walk's first step: this episode's overturn
+            self.overturn_plan = self.overturn.draw(env.time, turn_to_bin(self.params), rng)
+        start, end, rate = self.overturn_plan
         if not start <= env.time < end:
             return command
         pushed = np.array(command, float)
-        pushed[2] = self.overturn_rate / BASE_SCALE[2]
+        pushed[2] = rate / BASE_SCALE[2]
         return pushed
 
     def _goto(self, env, target: np.ndarray, vmax=(0.3, 0.2, 0.6), gain: float = 1.5
