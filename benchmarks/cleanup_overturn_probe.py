@@ -12,8 +12,8 @@ turn back. Everything after the recording (training, rollouts, results) is the e
         --overrun 0.5 3 --rate 0.15 0.35]
 
 The recording is made in this process (one worker: a spawned pool would not see the
-setting), and `overturn.json` beside it names the setting so that another one never reuses
-it.
+setting); its metadata names the setting, and a run that asks for another one does not reuse
+it (`check_recording`).
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-from dataclasses import asdict
 from pathlib import Path
 
 
@@ -49,15 +48,6 @@ def main() -> None:
     from univlat.sim.tasks.overturn import Overturn
 
     overturn = Overturn(args.share, tuple(args.pause), tuple(args.overrun), tuple(args.rate))
-    setting = json.loads(json.dumps(asdict(overturn)))  # as overturn.json holds it
-    marker = args.out / "overturn.json"
-    if (args.out / "data" / "cleanup").exists():
-        held = json.loads(marker.read_text()) if marker.is_file() else None
-        if held != setting:
-            raise SystemExit(f"{args.out}/data/cleanup was recorded with overturn {held}, this "
-                             f"run asks for {setting}; use another --out")
-    args.out.mkdir(parents=True, exist_ok=True)
-    marker.write_text(json.dumps(setting, indent=1) + "\n")
     ComposedCleanup.overturn = overturn
     cells = tuple(Cell("cleanup", v, s, args.episodes) for v in args.variants
                   for s in args.seeds)

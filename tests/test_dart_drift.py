@@ -187,6 +187,38 @@ def test_a_recording_is_reused_only_with_the_same_dart_noise(tmp_path):
     check_recording(tmp_path, "sweeping", 12, 0, dart_noise=0.05)
     with pytest.raises(ValueError, match=r"DART noise sigma 0\.05, this run asks for 0\.0"):
         check_recording(tmp_path, "sweeping", 12, 0)
+    # a recording from before the task's push was noted pushed nothing
+    with pytest.raises(ValueError, match=r"DART push None, this run asks for \{'overturn'"):
+        check_recording(tmp_path, "sweeping", 12, 0, 0.05, {"overturn": {"share": 0.5}})
+
+
+def test_a_dart_recording_notes_the_task_push_and_refuses_mixed_ones(tmp_path, monkeypatch):
+    """The episodes report the push they were recorded with (a spawned worker would not see a
+    setting changed in the parent); the recording keeps it beside its noise and is reused only
+    with the same; episodes that disagree leave nothing written."""
+    import univlat.sim.record as record
+    from univlat.data.lerobot import DatasetError
+    from univlat.sim.record import RecordSettings, check_recording, record_dataset
+
+    one = record.episode_arrays("backtap", 0, (16, 16), None, (0.02, 0.5))
+    assert one["dart_push"] is None  # Back-Tap pushes nothing
+    push = {"overturn": {"share": 1.0, "rate_rad_s": [0.2, 0.3]}}
+
+    def fake(pushes):
+        return lambda task, seed, *a: {**one, "seed": seed, "success": True,
+                                       "dart_push": pushes(seed)}
+
+    settings = RecordSettings(task="backtap", episodes=2, workers=1, dart_noise=0.02,
+                              camera_size=(16, 16), codec="libx264", progress=False)
+    monkeypatch.setattr(record, "episode_arrays", fake(lambda seed: push))
+    assert record_dataset(tmp_path / "a", settings)["dart"]["push"] == push
+    check_recording(tmp_path / "a", "backtap", 2, 0, 0.02, push)
+    with pytest.raises(ValueError, match=r"DART push \{'overturn'.*this run asks for None"):
+        check_recording(tmp_path / "a", "backtap", 2, 0, 0.02, None)
+    monkeypatch.setattr(record, "episode_arrays", fake(lambda seed: push if seed else None))
+    with pytest.raises(DatasetError, match="different DART pushes"):
+        record_dataset(tmp_path / "b", settings)
+    assert not (tmp_path / "b").exists()
 
 
 def test_the_drift_figure_says_what_was_rolled_out(tmp_path):

@@ -8,6 +8,8 @@ in the task's report.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -131,6 +133,18 @@ def test_the_overturn_is_off_unless_asked() -> None:
     for phase in ("turn", "walk", "align"):
         task.phase = phase
         assert task.dart_push(None, command, np.random.default_rng(0)) is command
+    assert task.dart_push_setting() is None
+
+
+def test_the_overturn_setting_is_what_a_recording_notes() -> None:
+    """As JSON values (the ranges as lists), so that a recording's metadata read back compares
+    equal to a run's ask."""
+    task = ComposedCleanup()
+    task.overturn = Overturn(0.25, (0.0, 1.0), (0.5, 2.0), (0.1, 0.2))
+    setting = task.dart_push_setting()
+    assert setting == {"overturn": {"share": 0.25, "pause_s": [0.0, 1.0],
+                                    "overrun_s": [0.5, 2.0], "rate_rad_s": [0.1, 0.2]}}
+    assert json.loads(json.dumps(setting)) == setting
 
 
 class _Recorder(DartExpertController):

@@ -144,9 +144,11 @@ class ExperimentSettings:
 def record_or_reuse(data: Path, task: str, demos: int, workers: int, progress: bool,
                     seed: int = 0, dart_noise: float = 0.0) -> Path:
     from univlat.sim.record import RecordSettings, check_recording, record_dataset
+    from univlat.sim.tasks import make_task
 
     if (data / "meta" / "info.json").exists():
-        check_recording(data, task, demos, seed, dart_noise)
+        push = make_task(task).demonstration_task().dart_push_setting() if dart_noise else None
+        check_recording(data, task, demos, seed, dart_noise, push)
     else:
         record_dataset(data, RecordSettings(task=task, episodes=demos, seed=seed,
                                             workers=workers, progress=progress,

@@ -79,7 +79,8 @@ def episode_arrays(task: str, seed: int, camera_size: tuple[int, int],
     }
     return {"seed": seed, "success": rec.result.success, "reason": rec.result.reason,
             "params": rec.params, "instruction": env.task.instruction, "arrays": out,
-            "events": task_events(env), "base_pose": pose_track(rec.base_poses)}
+            "events": task_events(env), "base_pose": pose_track(rec.base_poses),
+            "dart_push": env.task.dart_push_setting() if dart[0] > 0 else None}
 
 
 POSE_TRACK_HZ = 10
@@ -157,6 +158,7 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
     attempts = s.max_attempts or 2 * s.episodes
     seeds = list(range(s.seed, s.seed + attempts))
     kept, rejected = [], []
+    pushes: list[dict[str, Any] | None] = []  # each kept episode's `Task.dart_push_setting`
     writer: LeRobotWriter | None = None
     bar = tqdm(total=s.episodes, desc=f"recording {s.task}", unit="ep", disable=not s.progress)
     try:
@@ -169,6 +171,7 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
                     writer = LeRobotWriter(out, CONTROL_HZ, _features(ep["arrays"]),
                                            codec=s.codec, modality=_modality(ep["arrays"]))
                 writer.add_episode(ep["arrays"], ep["instruction"])
+                pushes.append(ep["dart_push"])
                 kept.append({"seed": ep["seed"], "params": ep["params"],
                              "events": ep["events"], "base_pose": ep["base_pose"]})
                 bar.update(1)
@@ -180,6 +183,10 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
         if len(kept) < s.episodes:
             log.warning("%s: only %d of %d demonstrations succeeded in %d attempts", s.task,
                         len(kept), s.episodes, attempts)
+        if any(p != pushes[0] for p in pushes):  # a worker process saw another task setting
+            raise DatasetError(f"task {s.task!r}: the episodes were recorded with different "
+                               f"DART pushes {sorted({json.dumps(p) for p in pushes})}; nothing "
+                               "written")
         writer.finalize()
     except BaseException:
         if writer is not None:
@@ -188,7 +195,8 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
     finally:
         bar.close()
     summary = {"task": s.task, "seed": s.seed, "kept": len(kept), "rejected": rejected,
-               "dart": {"sigma": s.dart_noise, "tau": s.dart_tau} if s.dart_noise else None,
+               "dart": {"sigma": s.dart_noise, "tau": s.dart_tau, "push": pushes[0]}
+               if s.dart_noise else None,
                "pose_track_hz": POSE_TRACK_HZ, "episodes": kept, "layout": jq_garment().name,
                "episode_events": [k["events"] for k in kept]}  # in dataset episode order
     (out / "meta" / "sim_recording.json").write_text(json.dumps(summary, indent=2))
@@ -196,8 +204,9 @@ def record_dataset(out: str | Path, s: RecordSettings) -> dict[str, Any]:
 
 
 def check_recording(data: Path, task: str, demos: int, seed: int = 0,
-                    dart_noise: float = 0.0) -> None:
-    """A dataset left by an earlier run is reused only if it holds what this run asks for."""
+                    dart_noise: float = 0.0, dart_push: dict[str, Any] | None = None) -> None:
+    """A dataset left by an earlier run is reused only if it holds what this run asks for
+    (`dart_push`: the task's `dart_push_setting`, for a DART recording)."""
     meta = data / "meta" / "sim_recording.json"
     if not meta.exists():
         raise ValueError(f"{data}: exists but was not recorded by `univlat sim record` "
@@ -213,3 +222,7 @@ def check_recording(data: Path, task: str, demos: int, seed: int = 0,
     if held_sigma != dart_noise:
         raise ValueError(f"{data}: recorded with DART noise sigma {held_sigma}, this run asks "
                          f"for {dart_noise}; use another --out or the same --dart-noise")
+    held_push = (rec.get("dart") or {}).get("push")  # older recordings pushed nothing
+    if dart_noise and held_push != dart_push:
+        raise ValueError(f"{data}: recorded with the DART push {held_push}, this run asks for "
+                         f"{dart_push}; use another --out")

@@ -108,6 +108,11 @@ class Task(ABC):
         stays the expert's clean decision). `rng` is the recording's. Default: unchanged."""
         return command
 
+    def dart_push_setting(self) -> dict[str, Any] | None:
+        """What `dart_push` does, as plain JSON values: a DART recording notes it beside its
+        noise, and is reused only by a run that asks for the same. None: it pushes nothing."""
+        return None
+
     def demonstration_task(self) -> Task:
         """The task as demonstrations are recorded on it (default: the same task). A task whose
         evaluation is wider than its demonstrations (Hugging: one participant demonstrated,

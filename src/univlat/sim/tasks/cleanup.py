@@ -447,6 +447,9 @@ class ComposedCleanup(Task):
         self.arm_cmd = np.zeros(14)
         self.vel_cmd = np.zeros(3)
 
+    def dart_push_setting(self) -> dict[str, Any] | None:
+        return None if self.overturn is None else {"overturn": self.overturn.as_json()}
+
     def dart_push(self, env, command: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         if self.overturn is None or self.phase != "walk":
             return command

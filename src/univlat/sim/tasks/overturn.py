@@ -9,7 +9,7 @@ the way back (BENCHMARKS.md, "Cleanup: a turn that starts again").
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -34,3 +34,7 @@ class Overturn:
         if rng.random() >= self.share:
             start = end = math.inf
         return start, end, math.copysign(float(rng.uniform(*self.rate_rad_s)), turn_sign)
+
+    def as_json(self) -> dict[str, float | list[float]]:
+        """The setting as a recording's metadata holds it (ranges as lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
