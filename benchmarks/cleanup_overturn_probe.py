@@ -6,6 +6,8 @@ heading. This runs `univlat experiment` on Cleanup with `ComposedCleanup.overtur
 the recording: in a share of the DART episodes, after a drawn pause once the expert has
 stopped turning, the executed turn runs on for a drawn time at a drawn rate while the labels
 turn back. Everything after the recording (training, rollouts, results) is the experiment's.
+The defaults are the task's own setting, the medium profile's recording since 2026-12-25;
+the options try others.
 
     python benchmarks/cleanup_overturn_probe.py --out runs/cleanup-overturn \\
         --variants tactile_no_pred --steps 14400 [--share 0.5 --pause 0 1.5 \\

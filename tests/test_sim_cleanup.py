@@ -124,11 +124,17 @@ def test_box_put_in_the_bin_without_the_stages_is_no_success(env: G1SkinEnv) -> 
     assert r.reason.startswith("sweep")
 
 
-def test_the_overturn_is_off_unless_asked() -> None:
-    """The profile's recording is the plain DART one: without `overturn` the push leaves the
-    noised command alone in every phase, the walk included."""
+def test_the_recording_overturns_half_its_episodes_by_default() -> None:
+    """The benchmark's DART recording carries the overturn (`Overturn`'s defaults); a
+    recording without DART never calls the push."""
+    assert ComposedCleanup().overturn == Overturn(0.5, (0.0, 1.5), (0.5, 3.0), (0.15, 0.35))
+
+
+def test_without_the_overturn_the_push_leaves_the_command_alone() -> None:
+    """`overturn = None`: the plain DART recording, the noised command untouched in every
+    phase, the walk included."""
     task = ComposedCleanup()
-    assert task.overturn is None
+    task.overturn = None
     command = np.linspace(-0.5, 0.5, 20)
     for phase in ("turn", "walk", "align"):
         task.phase = phase
@@ -171,7 +177,7 @@ def test_an_overturn_turns_on_after_the_stop_and_the_labels_turn_back(env: G1Ski
         ctrl = _Recorder(sigma=0.02)
         result = run_episode(env, ctrl, 0).result
     finally:
-        del env.task.overturn  # back to the class's None for the other tests
+        del env.task.overturn  # back to the class's setting for the other tests
     assert result.success, result.reason
     walk = [s for s in ctrl.steps if s[0] == "walk"]
     start = walk[0][1] + pause

@@ -45,7 +45,9 @@ ALL_TASKS = ("backtap", "sweeping", "basket", "hugging", "cleanup")
 #: (0/10 every variant on plain ones; on DART ones Cleanup's Tactile w/o Prediction reaches
 #: stage 0.37). 0.02 is what both experts still succeed under (BENCHMARKS.md). Hugging's
 #: at 0.1, where its task lets noise go (the arms on the walk-up, the walk in the embrace:
-#: `HumanRobotHugging.dart_weights`): without it a policy's raised arms run off the ring
+#: `HumanRobotHugging.dart_weights`): without it a policy's raised arms run off the ring.
+#: Cleanup's DART recording overturns the turn to the bin in half its episodes (the task's
+#: `ComposedCleanup.overturn`; BENCHMARKS.md, "Cleanup on the overturn recording")
 PROFILE_DART = {"sweeping": 0.02, "cleanup": 0.02, "hugging": 0.1}
 
 #: Training steps of the medium profile per task: Back-Tap learns in 3600; Basket and Hugging
@@ -118,7 +120,7 @@ class ExperimentSettings:
         interrupted run has the main table first: main cells, then the spread, then the
         ablations. Back-Tap trains 3600 steps, Basket and Hugging 7200, Sweeping and Cleanup
         14 400 (`MEDIUM_STEPS`); Sweeping's, Hugging's and Cleanup's demonstrations are DART
-        recordings (`PROFILE_DART`)."""
+        recordings (`PROFILE_DART`), Cleanup's with the overturn."""
         cells = [Cell(t, v, s, episodes) for t in tasks for v in MAIN_VARIANTS for s in seeds]
         cells += [Cell(t, v, spread_seed, episodes) for t in spread_tasks if t in tasks
                   for v in MAIN_VARIANTS if spread_seed not in seeds]

@@ -38,6 +38,10 @@ walls, squeeze (until both arms press > 4 N), swing the arms up 1 rad at the sho
 bent as much, so the forearms keep their slope) while stepping back 0.17 m, back away, turn to
 the bin, walk until the box is over its centre, and open the arms so the box drops in. Arm poses
 come from a small damped-least-squares IK on a scratch copy of the model, once per episode.
+A DART recording (the benchmark's) overturns the turn to the bin in half its episodes
+(`overturn`): after a drawn pause, what is executed turns on past the bin's heading for a
+drawn time while the labels are the expert's way back, the correction trained policies that
+start turning again need (BENCHMARKS.md, "Cleanup: a turn that starts again").
 
 Verdict (checked every control step, latched; stages are sequential: one counts only once the
 previous one has):
@@ -169,8 +173,8 @@ class ComposedCleanup(Task):
     execute_tokens = 8  # with decisions held 16 tokens the two-arm lift never holds the box
     stage_names = ("sweep", "lift", "carry")
     #: DART recordings only: the turn to the bin runs on past its heading in some episodes,
-    #: the labels turning back (`Overturn`). None: off, the profile's recording.
-    overturn: Overturn | None = None
+    #: the labels turning back (`Overturn`); the benchmark's recording. None: off.
+    overturn: Overturn | None = Overturn()
 
     # ------------------------------------------------------------ randomisation and scene
     def sample(self, rng: np.random.Generator) -> dict[str, Any]:
