@@ -4,8 +4,9 @@ Reads an experiment's Cleanup rows (their rollout traces hold the true base pose
 and the recording's pose tracks (10 Hz), aligns every path at the moment its heading passes
 10 deg beyond the hug heading (+y, where the turn to the bin begins), and prints, per lifted
 rollout, how nearly it stopped 4-8 s later (where the expert stops), the turn reached 8 s and
-10 s later, the turn rate over the rest of the rollout and the outcome; with --out it draws
-yaw against time, the demonstrations in grey.
+10 s later, the turn rate over the rest of the rollout, the turn at its end and the outcome;
+with --out it draws yaw against time (the first --until s), the demonstrations in grey and
+the bin's heading once and twice round dotted.
 
     python benchmarks/cleanup_carry_turn.py runs/cleanup-14400/results.jsonl \\
         --data runs/cleanup-14400/data/cleanup --out benchmarks/figures/cleanup_carry_turn.png
@@ -75,7 +76,7 @@ def demo_turns(data: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     return [t for t in tracks if t is not None]
 
 
-def plot(rollouts: list[dict], demos: list, path: Path) -> Path:
+def plot(rollouts: list[dict], demos: list, path: Path, until: float = 40.0) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -98,8 +99,11 @@ def plot(rollouts: list[dict], demos: list, path: Path) -> Path:
     handles += [plt.Line2D([], [], color="k", label="success"),
                 plt.Line2D([], [], color="k", ls="--", label="failure")]
     ax.legend(handles=handles, fontsize=8, loc="upper left")
-    ax.set_xlim(-1, 40)
-    ax.set_ylim(0, 720)
+    ax.set_xlim(-1, until)
+    shown = [r["turn"][r["t"] <= until].max() for r in rollouts]
+    ax.set_ylim(0, max([720.0, *shown]) + 20)
+    for k in range(1, int(ax.get_ylim()[1] // 360) + 1):  # the bin's heading, once round
+        ax.axhline(145 + 360 * k, color="0.5", lw=0.9, ls=":")
     ax.set_xlabel("time since the turn to the bin began (s)")
     ax.set_ylabel("turned from the hug heading (deg)")
     ax.set_title(f"Cleanup carry: the turn to the bin, {len(rollouts)} lifted rollouts")
@@ -115,6 +119,7 @@ def main() -> None:
     ap.add_argument("results", type=Path, help="an experiment's results.jsonl (traced rows)")
     ap.add_argument("--data", type=Path, help="the Cleanup recording, for the expert's turns")
     ap.add_argument("--out", type=Path, help="PNG to draw")
+    ap.add_argument("--until", type=float, default=40.0, help="s of the turn the figure shows")
     args = ap.parse_args()
     rollouts = lifted_rollouts(args.results)
     demos = demo_turns(args.data) if args.data else []
@@ -123,14 +128,15 @@ def main() -> None:
         print(f"demonstrations: {len(demos)}, turned {min(stops):.0f}-{max(stops):.0f} deg "
               f"10 s after the turn began")
     print("variant                 episode  slowest 4-8 s  8 s   10 s  rate after 20 s  "
-          "success  reason")
+          "at the end      success  reason")
     for r in rollouts:
         t, turn = r["t"], r["turn"]
         print(f"{r['variant']:22s}  {r['episode']}  {slowest(t, turn, 4.0, 8.0):6.1f} deg/s  "
               f"{_at(t, turn, 8):4.0f}  {_at(t, turn, 10):4.0f}  {rate_after(t, turn, 20.0):6.1f}"
-              f" deg/s      {r['success']!s:5s}    {r['reason'][:40]}")
+              f" deg/s  {turn[-1]:5.0f} deg {t[-1]:3.0f} s  {r['success']!s:5s}    "
+              f"{r['reason'][:40]}")
     if args.out:
-        print(plot(rollouts, demos, args.out))
+        print(plot(rollouts, demos, args.out, args.until))
 
 
 if __name__ == "__main__":
