@@ -23,6 +23,7 @@ import numpy as np
 
 HUG_HEADING = math.pi / 2  # the expert hugs the box facing +y
 START_PAST = math.radians(10.0)
+BIN_TURN_DEG = 145.0  # where the demonstrations stop: the bin's heading from the hug heading
 
 
 def turn_from_start(yaw: np.ndarray, hz: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -102,8 +103,8 @@ def plot(rollouts: list[dict], demos: list, path: Path, until: float = 40.0) -> 
     ax.set_xlim(-1, until)
     shown = [r["turn"][r["t"] <= until].max() for r in rollouts]
     ax.set_ylim(0, max([720.0, *shown]) + 20)
-    for k in range(1, int(ax.get_ylim()[1] // 360) + 1):  # the bin's heading, once round
-        ax.axhline(145 + 360 * k, color="0.5", lw=0.9, ls=":")
+    for k in range(1, int(ax.get_ylim()[1] // 360) + 1):  # the bin's heading, k times round
+        ax.axhline(BIN_TURN_DEG + 360 * k, color="0.5", lw=0.9, ls=":")
     ax.set_xlabel("time since the turn to the bin began (s)")
     ax.set_ylabel("turned from the hug heading (deg)")
     ax.set_title(f"Cleanup carry: the turn to the bin, {len(rollouts)} lifted rollouts")

@@ -125,8 +125,7 @@ def test_box_put_in_the_bin_without_the_stages_is_no_success(env: G1SkinEnv) -> 
 
 
 def test_the_recording_overturns_half_its_episodes_by_default() -> None:
-    """The benchmark's DART recording carries the overturn (`Overturn`'s defaults); a
-    recording without DART never calls the push."""
+    """The benchmark's DART recording carries the overturn (`Overturn`'s defaults)."""
     assert ComposedCleanup().overturn == Overturn(0.5, (0.0, 1.5), (0.5, 3.0), (0.15, 0.35))
 
 
