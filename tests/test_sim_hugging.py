@@ -262,6 +262,32 @@ def test_skin_feels_the_embrace():
     assert frame[device][channels].max() > 25
 
 
+def test_the_walk_stops_only_on_a_touch_the_chest_skin_shows():
+    """Under a DART recording's noise the torso may meet the person first at the garment's top
+    edge, 3 cm above the chest patch: on seed 1 the torso link bore 45 N and the skin read
+    nothing, yet the expert stopped and closed, a decision without a cue. The expert stops
+    on the force the torso garment's taxels bear, so the chest skin has lit before the close."""
+    from univlat.sim.rollout import DartExpertController
+
+    env = make_env(HumanRobotHugging(participants=(0,)))
+    ctrl = DartExpertController(sigma=0.1)
+    env.reset(1)
+    ctrl.reset(env, 1)
+    task = env.task
+    device, channels = env.skin.patch_channels("chest")
+    obs = None
+    first = None
+    lit = 0.0
+    while task.phase == "approach":
+        env.step(ctrl(env, obs))
+        assert env.time < 20
+        frame = env.skin_frames[-1][device][channels].astype(float)
+        first = frame if first is None else first
+        lit = max(lit, float((frame - first).max()))
+    assert task.touch_t is not None
+    assert lit > 25, f"the chest skin read at most {lit:.0f} counts before the close"
+
+
 def test_holding_on_fails():
     """Arms that stay closed when the person leaves: they walk out of the side embrace (the
     module's "interpretation and limits"), and the arms still up fail `stand`."""

@@ -57,6 +57,11 @@ def _taxel_point(region: str, row: int, col: int) -> tuple[str, np.ndarray, np.n
 
 
 def _press(region: str, row: int, col: int, force: float, seconds: float = 0.4):
+    return _press_scene(region, row, col, force, seconds)[0]
+
+
+def _press_scene(region: str, row: int, col: int, force: float, seconds: float = 0.4):
+    """(max raw frame over 5 reads, data, sensor) with the probe pressing one taxel."""
     model, data, decoder, sensor = _scene()
     body_name, point, normal = _taxel_point(region, row, col)
     body = model.body(body_name).id
@@ -80,7 +85,8 @@ def _press(region: str, row: int, col: int, force: float, seconds: float = 0.4):
     for _ in range(5):
         mujoco.mj_step(model, data)
         frames.append(sensor.read(data))
-    return {d: np.max([f[d] for f in frames], axis=0).astype(int) for d in frames[0]}
+    return ({d: np.max([f[d] for f in frames], axis=0).astype(int) for d in frames[0]}, data,
+            sensor)
 
 
 def _region_max(frame: dict[str, np.ndarray]) -> dict[str, int]:
@@ -109,6 +115,17 @@ def test_press_lights_only_its_region(region, row, col):
         assert grid[row].max() >= 0.5 * grid.max()
     else:
         assert grid[row, col] >= 0.5 * grid.max()
+
+
+def test_region_force_is_the_press_on_that_region_only():
+    """What an expert that decides on touch reads: the probe's 4 N on the chest, 0 on every
+    other region; an unknown region is a KeyError naming it."""
+    _, data, sensor = _press_scene("chest", 2, 3, force=4.0)
+    assert sensor.region_force(data, "chest") == pytest.approx(4.0, rel=0.25)
+    for other in ("central_back", "left_shoulder", "left_arm", "right_arm"):
+        assert sensor.region_force(data, other) == 0.0
+    with pytest.raises(KeyError, match="belly"):
+        sensor.region_force(data, "belly")
 
 
 def test_counts_rise_with_force():

@@ -267,6 +267,8 @@ class SkinSensor:
             self._channel_of[idx] = np.asarray(region.channels)[cells]
             adj = _neighbour_matrix(region)[np.ix_(cells, cells)]
             self._crosstalk[np.ix_(idx, idx)] += self.adc.crosstalk * adj
+        self._region_taxels = {r.name: np.flatnonzero(region_of == ri)
+                               for ri, r in enumerate(self.layout.regions)}
         self._device_idx = {d.name: np.flatnonzero(
             [self.layout.regions[r].device == d.name for r in region_of])
             for d in self.layout.devices}
@@ -323,6 +325,15 @@ class SkinSensor:
         wsum = np.bincount(self._taxel_slot, weights=w, minlength=len(self.bodies))
         share = np.divide(forces, wsum, out=np.zeros_like(forces), where=wsum > 0)
         return w * share[self._taxel_slot]
+
+    def region_force(self, data: mujoco.MjData, region: str) -> float:
+        """Newtons the taxels of one region bear now (before the ADC): a touch the region's
+        skin can show, where a body's contact force also counts contacts between its patches
+        (an expert that decides on touch reads this, not the body's force)."""
+        if region not in self._region_taxels:
+            raise KeyError(f"skin region {region!r}: not in layout {self.layout.name!r} "
+                           f"(regions: {sorted(self._region_taxels)})")
+        return float(self.taxel_forces(data)[self._region_taxels[region]].sum())
 
     def read(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """{device: (channels,) uint8} raw counts, as the garment's driver delivers them."""

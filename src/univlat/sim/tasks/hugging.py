@@ -28,8 +28,11 @@ correction, forward speed 1.2/s times the chest's distance to the person (at mos
 least 0.02 m/s), so it creeps the last centimetres. The speed is commanded as is, no ramp of the
 expert's own: the decoder's base servo smooths it, and a ramp would be expert state that no
 observation shows (a policy copying it from standing still creeps at the ramp's first step).
-Touch, not distance, ends the walk: once the true contact force between the person and the
-torso link (the chest garment) exceeds 2.5 N, it walks on for a person-like reaction delay of
+Touch, not distance, ends the walk: once the chest patch's taxels bear more than 2.5 N (the
+force that patch's skin shows, not the torso link's: under a DART recording's waist noise the
+torso sometimes meets the person first at the garment's top edge, 3 cm above the patch, where
+the link bore up to 45 N and the skin read nothing, and the expert stopped without a cue), it
+walks on for a person-like reaction delay of
 0.2 s, then stops (the chest stays lightly in contact, about 1-3 N, with a transient of up to
 ~25 N at first touch on the stiffest clothing), so the chest skin lights before the arms move,
 the cue a policy needs to stop walking. Then it closes each arm along a fixed path (shoulder
@@ -220,9 +223,9 @@ class HumanRobotHugging(Task):
         self.disengage_t: float | None = None
         self._qerr, self._qinv, self._rv = np.zeros(4), np.zeros(4), np.zeros(3)
         self._f6 = np.zeros(6)
-        self.log: dict[str, list] = {k: [] for k in ("t", "fl", "fr", "chest", "total",
-                                                     "arms_touch",
-                                                     "arm_speed", "base", "q_upper")}
+        self.log: dict[str, list] = {k: [] for k in (
+            "t", "fl", "fr", "chest", "chest_skin", "total", "arms_touch", "arm_speed", "base",
+            "q_upper")}
         # expert state
         self.phase = "approach"
         self.grip = {"left": 0.0, "right": 0.0}
@@ -298,6 +301,14 @@ class HumanRobotHugging(Task):
         return fl, fr, fc, total, arms
 
     @staticmethod
+    def _chest_skin_force(env: G1SkinEnv, link_force: float) -> float:
+        """What the chest patch's taxels bear (the touch its skin shows); the torso link's
+        force where the simulation has no skin or the layout no chest patch."""
+        if env.skin is None or "chest" not in env.layout.region_names:
+            return link_force
+        return env.skin.region_force(env.data, "chest")
+
+    @staticmethod
     def _heading_frame(env: G1SkinEnv, point: np.ndarray) -> np.ndarray:
         """(forward, left) of a world (x, y) point from the pelvis, in its heading frame."""
         x, y, yaw = env.base_pose()
@@ -348,8 +359,8 @@ class HumanRobotHugging(Task):
             raise_arms = min(1.0, t / 1.0)
             # slow down as the chest nears the person, but only touch says "stop"
             vx_goal = float(np.clip(APPROACH_GAIN * gap, APPROACH_CREEP, APPROACH_MAX))
-            fc = self.log["chest"][-1] if self.log["t"] else 0.0
-            if self.touch_t is None and fc > CHEST_TOUCH_N:
+            felt = self.log["chest_skin"][-1] if self.log["t"] else 0.0
+            if self.touch_t is None and felt > CHEST_TOUCH_N:
                 self.touch_t = t
             if self.touch_t is not None and t >= self.touch_t + REACTION_S:
                 vx_goal = 0.0
@@ -406,6 +417,7 @@ class HumanRobotHugging(Task):
         lg["fl"].append(fl)
         lg["fr"].append(fr)
         lg["chest"].append(fc)
+        lg["chest_skin"].append(self._chest_skin_force(env, fc))
         lg["total"].append(total)
         lg["arms_touch"].append(arms)
         qd = d.qvel[env.handles.qvel[_ARMS]]
