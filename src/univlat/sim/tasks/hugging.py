@@ -224,8 +224,8 @@ class HumanRobotHugging(Task):
         self._qerr, self._qinv, self._rv = np.zeros(4), np.zeros(4), np.zeros(3)
         self._f6 = np.zeros(6)
         self.log: dict[str, list] = {k: [] for k in (
-            "t", "fl", "fr", "chest", "chest_skin", "total", "arms_touch", "arm_speed", "base",
-            "q_upper")}
+            "t", "fl", "fr", "chest", "total", "arms_touch", "arm_speed", "base", "q_upper")}
+        self.chest_felt = 0.0  # N on the chest patch's taxels, read only until the touch
         # expert state
         self.phase = "approach"
         self.grip = {"left": 0.0, "right": 0.0}
@@ -359,8 +359,7 @@ class HumanRobotHugging(Task):
             raise_arms = min(1.0, t / 1.0)
             # slow down as the chest nears the person, but only touch says "stop"
             vx_goal = float(np.clip(APPROACH_GAIN * gap, APPROACH_CREEP, APPROACH_MAX))
-            felt = self.log["chest_skin"][-1] if self.log["t"] else 0.0
-            if self.touch_t is None and felt > CHEST_TOUCH_N:
+            if self.touch_t is None and self.chest_felt > CHEST_TOUCH_N:
                 self.touch_t = t
             if self.touch_t is not None and t >= self.touch_t + REACTION_S:
                 vx_goal = 0.0
@@ -417,7 +416,8 @@ class HumanRobotHugging(Task):
         lg["fl"].append(fl)
         lg["fr"].append(fr)
         lg["chest"].append(fc)
-        lg["chest_skin"].append(self._chest_skin_force(env, fc))
+        if self.phase == "approach" and self.touch_t is None:  # the only time it is asked
+            self.chest_felt = self._chest_skin_force(env, fc)
         lg["total"].append(total)
         lg["arms_touch"].append(arms)
         qd = d.qvel[env.handles.qvel[_ARMS]]
