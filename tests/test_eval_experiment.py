@@ -271,3 +271,19 @@ def test_the_progress_line_says_what_remains_and_when_it_ends():
     eta.finish("x", now=1600.0)
     eta.finish("y", now=1900.0)
     assert eta.finish("z", now=5000.0) == "experiment: all 4 cells done in 1 h 07 min"
+
+
+def test_a_task_with_its_own_chunk_length_trains_the_stand_in_at_it(fake_pipeline, tmp_path,
+                                                                    monkeypatch):
+    """Hugging's chunk (`Task.action_horizon`, 8) is what its cells train at; Back-Tap keeps
+    the preset's 40, and a base keeps its released horizon."""
+    horizons = {}
+    train = E.train_or_reuse
+    monkeypatch.setattr(E, "train_or_reuse", lambda cfg, *a: horizons.setdefault(
+        a[1].parts[-3], cfg.head.action_horizon) and train(cfg, *a))
+    s = E.ExperimentSettings.quick(tasks=("backtap", "hugging"), variants=("tactile_no_pred",),
+                                   episodes=1, out_dir=tmp_path, progress=False, traces=False)
+    E.run_experiment(s)
+    assert horizons == {"backtap": 40, "hugging": 8}
+    assert E.task_chunk_overrides("hugging") == {"head.action_horizon": 8}
+    assert E.task_chunk_overrides("sweeping") == {}

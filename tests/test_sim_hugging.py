@@ -288,6 +288,37 @@ def test_the_walk_stops_only_on_a_touch_the_chest_skin_shows():
     assert lit > 25, f"the chest skin read at most {lit:.0f} counts before the close"
 
 
+def test_no_chunk_predicted_before_the_chest_touches_holds_the_stop_or_the_close():
+    """A policy is trained on chunks of `action_horizon` expert labels from each step. Every
+    chunk that starts before the chest's touch must be walk-on labels only: a chunk that held
+    the stop or the close would teach a policy to take them on what it sees, before the touch
+    (as at the preset's 40 tokens, 0.8 s, against the expert's 0.2 s reaction)."""
+    task = HumanRobotHugging(participants=(0,))
+    env = make_env(task)
+    labels = []  # (touch registered, walking on with arms open)
+
+    class LoggedExpert:
+        def reset(self, env, seed: int) -> None:
+            pass
+
+        def __call__(self, env, obs) -> np.ndarray:
+            token = env.task.expert(env)
+            walking = token_to_command(token)[0] > 0 and max(env.task.grip.values()) == 0.0
+            labels.append((env.task.touch_t is not None, walking))
+            return token
+
+    result = run_episode(env, LoggedExpert(), seed=0).result
+    assert result.success, result.reason
+    touched = np.array([t for t, _ in labels])
+    walking = np.array([w for _, w in labels])
+    first_touch = int(np.argmax(touched))
+    assert touched.any() and walking[:first_touch].all()
+    H = task.action_horizon
+    assert task.execute_tokens <= H
+    assert walking[:first_touch - 1 + H].all()  # the last chunk started before the touch
+    assert not walking[first_touch:first_touch + 40].all()  # a 40-token chunk held the stop
+
+
 def test_holding_on_fails():
     """Arms that stay closed when the person leaves: they walk out of the side embrace (the
     module's "interpretation and limits"), and the arms still up fail `stand`."""

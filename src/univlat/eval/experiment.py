@@ -322,7 +322,7 @@ def _train_standin(cell: Cell, kind: str, s: ExperimentSettings, data: Path,
     cfg = make_config(s.preset, cell.variant, **{
         "backbone.kind": kind, "optim.steps": s.steps_for(cell.task),
         "optim.batch_size": s.batch_size, "optim.lr": 3e-4 if s.lr is None else s.lr,
-        "optim.seed": cell.seed},
+        "optim.seed": cell.seed}, **task_chunk_overrides(cell.task),
         **layout_overrides(layout))
 
     def load() -> tuple:  # one encoding of the task's data per backbone kind
@@ -337,6 +337,15 @@ def _train_standin(cell: Cell, kind: str, s: ExperimentSettings, data: Path,
         return inputs[kind]
 
     return train_or_reuse(cfg, load, run_dir, s.progress)
+
+
+def task_chunk_overrides(task: str) -> dict[str, int]:
+    """The stand-in's chunk length where the task sets its own (`Task.action_horizon`). A
+    base keeps its released horizon: its action head was pretrained at that length."""
+    from univlat.sim.tasks import make_task
+
+    horizon = make_task(task).action_horizon
+    return {} if horizon is None else {"head.action_horizon": horizon}
 
 
 def _train_on_base(cell: Cell, base: Path, s: ExperimentSettings, data: Path, layout,

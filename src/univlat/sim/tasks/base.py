@@ -74,6 +74,12 @@ class Task(ABC):
     # task's own expert, deciding only at chunk starts, still meets the criteria (measured with
     # `sim eval --policy expert-chunked --execute N`; see BENCHMARKS.md, "Task audit")
     execute_tokens: int = 16
+    # chunk length a policy trained for this task predicts (None: the preset's, 40). A decision
+    # the expert takes a reaction delay after a touch is in the targets of chunks predicted
+    # before that touch whenever the chunk is longer than the delay, so a policy learns to
+    # take it on what it sees, before the touch (BENCHMARKS.md, "Hugging: a chunk longer than
+    # the reaction, and a close before the touch")
+    action_horizon: int | None = None
 
     @abstractmethod
     def sample(self, rng: np.random.Generator) -> dict[str, Any]:

@@ -53,6 +53,9 @@ DART (`dart_weights`): noise on the waist and arms during the walk-up until the 
 during the embrace on the forward speed only, at 0.3 of sigma; none elsewhere (the grip is a
 force loop that noise only breaks).
 
+Policies trained for this task predict 8-token chunks (`action_horizon`, 0.16 s, under the
+expert's 0.2 s reaction delay), so no chunk predicted before a touch holds what it triggers.
+
 Success, in the paper's order; each criterion counts only once the one before it is possible
 (no embrace: not gentle, not smooth; no disengagement: no release; no release: no stand):
 - embrace (bilateral): both forearm sleeves (`*_elbow_link`) touch the person (> 1 N each)
@@ -118,7 +121,7 @@ GRIP_N = 8.0
 # closing speed, of the open-to-closed path per second: gain times the arm's clearance, capped
 CLOSE_GAIN, CLOSE_MIN, CLOSE_MAX = 8.0, 0.25, 1.2
 REACTION_S = 0.2  # s, a person-like delay between feeling something and acting on it
-CHEST_TOUCH_N = 2.5  # N on the torso link: the chest has touched the person
+CHEST_TOUCH_N = 2.5  # N on the chest patch's taxels: the chest has touched the person
 APPROACH_GAIN, APPROACH_MAX = 1.2, 0.35  # forward speed = gain * chest gap, m/s, capped
 APPROACH_CREEP = 0.02  # m/s, the slowest approach speed: walk on at this until touch
 HOLD_GAIN, HOLD_MAX = 1.0, 0.03  # base held where the walk stopped: m/s per m, capped
@@ -144,6 +147,10 @@ class HumanRobotHugging(Task):
     # the embrace is force feedback: with decisions held 4 tokens the arms do not settle in
     # time, with 8 or more they squeeze past 60 N
     execute_tokens = 2
+    # 0.16 s, shorter than the expert's REACTION_S (0.2 s): no chunk predicted before the chest
+    # touches holds the stop and the close that touch triggers (at 40 tokens, 0.8 s, policies
+    # closed on what they saw, before any touch)
+    action_horizon = 8
     stage_names = ("embrace", "gentle", "smooth", "release", "stand")
 
     def __init__(self, participants: tuple[int, ...] = (0, 1)) -> None:
