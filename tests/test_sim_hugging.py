@@ -116,55 +116,6 @@ def test_dart_noise_goes_to_the_arms_on_the_walk_up_and_the_walk_in_the_embrace(
     assert result.success, result.reason
 
 
-def test_a_dart_recording_closes_early_before_the_touch_and_labels_walk_on_arms_open():
-    """The recording's early close (`EarlyClose`): as the chest nears the person the executed
-    walk stops and the arms close partway, short of the person, while the labels say walk on,
-    arms open; then the expert walks on, touches and hugs. Off, nothing is pushed."""
-    from univlat.sim.rollout import DartExpertController
-
-    task = HumanRobotHugging(participants=(0,))
-    env = make_env(task)
-    ctrl = DartExpertController(sigma=0.1)
-    opened = np.concatenate(task._arm_token(1.0, {"left": 0.0, "right": 0.0}))
-
-    class Probe:
-        def reset(self, env, seed):
-            ctrl.reset(env, seed)
-            self.rows = []
-
-        def __call__(self, env, obs):
-            token = ctrl(env, obs)
-            t = env.task
-            pushing = t.early_grip > 0 and (t.early_end is None or env.time < t.early_end)
-            self.rows.append((t.early_grip if pushing else 0.0, t.touch_t is not None,
-                              token_to_command(token), token_to_command(ctrl.label),
-                              t.chest_felt))
-            return token
-
-    probe = Probe()
-    result = run_episode(env, probe, seed=8).result
-    assert result.success, result.reason
-    assert task.dart_push_setting() == {"early_close": task.early_close.as_json()}
-    gap_on, depth, _ = task.early_plan
-    assert 0.01 <= gap_on <= 0.06 and task.early_end is not None
-    pushed = [r for r in probe.rows if r[0] > 0 and not r[1]]
-    assert len(pushed) > 25  # half a second at least
-    for _grip, _, executed, label, chest in pushed:
-        assert abs(executed[0]) < 1e-6 and label[0] > 0  # stopped, and told to walk on
-        np.testing.assert_allclose(label[6:20] * 1.5, opened, atol=1e-5)  # arms open
-        assert chest < 2.5  # before the touch
-    assert max(r[0] for r in pushed) <= depth + 1e-9
-    deepest = max(pushed, key=lambda r: r[0])
-    assert np.abs(deepest[2][6:20] - deepest[3][6:20]).max() > 0.1  # the arms pushed shut
-    assert any(r[1] for r in probe.rows)  # the touch came after the push
-
-    task.early_close = None
-    env = make_env(task)
-    run_episode(env, probe, seed=8)
-    assert task.dart_push_setting() is None
-    assert all(r[0] == 0.0 for r in probe.rows)
-
-
 class PushedInTheHug:
     """The expert, with 0.03 m/s more forward speed for 0.5 s once the hug holds."""
 

@@ -51,13 +51,7 @@ nothing touching), which a policy without memory could not tell apart.
 
 DART (`dart_weights`): noise on the waist and arms during the walk-up until the chest touches;
 during the embrace on the forward speed only, at 0.3 of sigma; none elsewhere (the grip is a
-force loop that noise only breaks). And an early close (`dart_push`, `EarlyClose`): in half the
-episodes, once the chest is 1-6 cm from the person, what is executed stops the walk and closes
-the arms partway (20-60 % of the path, never nearer the person than 3 cm), holds them 0.3-1 s
-and opens them again before walking on, the labels saying walk on, arms open: the mistake
-trained policies make (closing on what they see, before the touch) with the expert's
-correction recorded. From then on that episode's arms get no noise (near the person it only
-knocks the forearms into them).
+force loop that noise only breaks).
 
 Policies trained for this task predict 8-token chunks (`action_horizon`, 0.16 s, under the
 expert's 0.2 s reaction delay), so no chunk predicted before a touch holds what it triggers.
@@ -93,11 +87,10 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 
-from univlat.sim.decoder import ARM_SCALE, COMMAND_DIM, encode_command
+from univlat.sim.decoder import COMMAND_DIM, encode_command
 from univlat.sim.robot import ARM_JOINTS, JOINT_NAMES, WAIST_JOINTS
 from univlat.sim.skin import FOAM, GARMENT_CENTRE, GARMENT_HALF
 from univlat.sim.tasks.base import Task, TaskResult
-from univlat.sim.tasks.early_close import EarlyClose
 
 if TYPE_CHECKING:
     from univlat.sim.env import G1SkinEnv
@@ -132,7 +125,6 @@ CHEST_TOUCH_N = 2.5  # N on the chest patch's taxels: the chest has touched the 
 APPROACH_GAIN, APPROACH_MAX = 1.2, 0.35  # forward speed = gain * chest gap, m/s, capped
 APPROACH_CREEP = 0.02  # m/s, the slowest approach speed: walk on at this until touch
 HOLD_GAIN, HOLD_MAX = 1.0, 0.03  # base held where the walk stopped: m/s per m, capped
-EARLY_CLOSE_CLEARANCE = 0.03  # m: a DART early close stops short of the person (`dart_push`)
 BASE_DART_WEIGHT = 0.3  # DART noise on the forward speed during the embrace, of sigma
 _CHEST_X = GARMENT_CENTRE[0] + GARMENT_HALF[0] + FOAM  # torso frame
 # left-arm offsets (pitch, roll, yaw, elbow, wrist roll, pitch, yaw); right arm mirrored
@@ -160,10 +152,6 @@ class HumanRobotHugging(Task):
     # closed on what they saw, before any touch)
     action_horizon = 8
     stage_names = ("embrace", "gentle", "smooth", "release", "stand")
-    #: a DART recording's push: in half its episodes the walk stops and the arms close partway
-    #: just before the chest touches, the labels saying walk on, arms open (`EarlyClose`; the
-    #: benchmark's recording). None: off.
-    early_close: EarlyClose | None = EarlyClose()
 
     def __init__(self, participants: tuple[int, ...] = (0, 1)) -> None:
         """`participants`: which body sizes `sample` draws from ((0,) for demonstrations)."""
@@ -178,55 +166,15 @@ class HumanRobotHugging(Task):
         policy's raised arms drift from the open ring (its base labels already follow the
         gap). During the embrace on the forward speed only, a fraction of it: the labels then
         step back to where the walk stopped. Never on the grip, a force loop where noise
-        squeezes the expert's own hugs past 60 N (BENCHMARKS.md), nor from an early close
-        (`dart_push`) on, which is the error to be corrected then."""
+        squeezes the expert's own hugs past 60 N (BENCHMARKS.md)."""
         w = np.zeros(COMMAND_DIM)
         if self.phase == "approach" and self.touch_t is None:
-            # from an early close on, that is the error shown: arm noise so near the person
-            # only knocks the forearms into them
-            w[3:] = 0.0 if self.early_grip > 0 or self.early_end is not None else 1.0
+            w[3:] = 1.0
         elif self.phase in ("close", "hold"):
             w[0] = BASE_DART_WEIGHT
         return w
 
     # ------------------------------------------------------------------ episode
-    def dart_push_setting(self) -> dict[str, Any] | None:
-        return None if self.early_close is None else {"early_close": self.early_close.as_json()}
-
-    def dart_push(self, env: G1SkinEnv, command: np.ndarray, rng: np.random.Generator
-                  ) -> np.ndarray:
-        """The early close (`EarlyClose`): from the drawn gap on, the executed walk stops and
-        the arms close partway along the expert's path, until the drawn hold has passed; only
-        in the walk-up, before the chest's touch, with the arms up. The labels stay the
-        expert's: walk on, arms open."""
-        if (self.early_close is None or self.phase != "approach" or self.touch_t is not None
-                or env.time < 1.0):
-            return command
-        if self.early_plan is None:  # the first step with the arms up: this episode's plan
-            self.early_plan = self.early_close.draw(rng)
-        gap_on, depth, hold = self.early_plan
-        step = self.early_close.rate / 50
-        if self.early_end is not None and env.time >= self.early_end:  # opening again
-            if self.early_grip == 0.0:
-                return command
-            self.early_grip = max(0.0, self.early_grip - step)
-        elif self.early_grip == 0.0 and self.chest_gap(env) >= gap_on:
-            return command
-        elif (self.early_grip < depth and self.early_end is None and
-              min(self._clearance(env, side) for side in ("left", "right"))
-              > EARLY_CLOSE_CLEARANCE):
-            self.early_grip = min(depth, self.early_grip + step)
-        elif self.early_end is None:  # as deep as drawn, or as near as the person lets it
-            self.early_end = env.time + hold
-        g = self.early_grip
-        closing = self._arm_token(1.0, {"left": g, "right": g})
-        opened = self._arm_token(1.0, {"left": 0.0, "right": 0.0})
-        pushed = np.array(command, float)
-        pushed[0] = 0.0  # the walk stops short
-        pushed[6:13] += (closing[0] - opened[0]) / ARM_SCALE
-        pushed[13:20] += (closing[1] - opened[1]) / ARM_SCALE
-        return pushed
-
     def sample(self, rng: np.random.Generator) -> dict[str, Any]:
         """Participant, where they stand, their clothing and how long they hold the hug."""
         participant = int(self.participants[int(rng.integers(len(self.participants)))])
@@ -293,11 +241,6 @@ class HumanRobotHugging(Task):
         self.vx = 0.0
         self.touch_t: float | None = None  # when the expert felt its chest touch the person
         self.stop_xy = np.zeros(2)  # where the walk stopped
-        # a DART recording's early close (`dart_push`): its plan, how far it has closed, when
-        # it ends
-        self.early_plan: tuple[float, float, float] | None = None
-        self.early_grip = 0.0
-        self.early_end: float | None = None
 
     # ------------------------------------------------------------------ script
     def target(self, t: float) -> tuple[np.ndarray, float]:
