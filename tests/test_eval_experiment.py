@@ -152,9 +152,9 @@ def test_medium_profile_is_all_tasks_with_a_spread_and_the_ablations():
     spread = [c for c in s.cells if c.seed == 43]
     abl = [c for c in s.cells if c.variant not in E.MAIN_VARIANTS]
     assert len(main) == 5 * 4 and {c.task for c in main} == set(E.ALL_TASKS)
-    assert {c.task for c in spread} == {"backtap", "basket"} and len(spread) == 2 * 4
+    assert {c.task for c in spread} == {"backtap", "basket", "hugging"} and len(spread) == 3 * 4
     assert {c.task for c in abl} == {"sweeping", "backtap"} and len(abl) == 2 * 3
-    assert len(s.cells) == 34 and all(c.episodes == 10 for c in s.cells)
+    assert len(s.cells) == 38 and all(c.episodes == 10 for c in s.cells)
     assert (s.demos, s.batch_size) == (20, 16)
     assert {t: s.steps_for(t) for t in E.ALL_TASKS} == {
         "backtap": 3600, "basket": 7200, "hugging": 7200, "sweeping": 14400, "cleanup": 14400}

@@ -113,9 +113,10 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
                        "closed-loop rollouts (resumable), then the report", formatter_class=fmt)
     e.add_argument("--profile", default="quick", choices=["quick", "medium", "full"],
                    help="quick: Back-Tap, 3 variants, 10 rollouts (CPU, ~16 min); medium: 5 "
-                   "tasks x 4 variants x 10, a second seed on Back-Tap and Basket, the "
-                   "ablations on Back-Tap and Sweeping; Back-Tap 3600 steps, Basket and Hugging "
-                   "7200, Sweeping and Cleanup 14400 (about 8 h on 2 CPU cores, resumable); "
+                   "tasks x 4 variants x 10, a second seed on Back-Tap, Basket and Hugging, "
+                   "the ablations on Back-Tap and Sweeping; Back-Tap 3600 steps, Basket and "
+                   "Hugging 7200, Sweeping and Cleanup 14400 (about 9 h on 2 CPU cores, "
+                   "resumable); "
                    "full: the paper's matrix (5 tasks x 4 variants x 20, ablations x 10, DP "
                    "baseline; for a GPU box)")
     e.add_argument("--out", default="runs/experiment", help="output directory (resumes)")

@@ -7,8 +7,8 @@ interrupted experiment picks up where it stopped without repeating a finished ro
 
 Profiles: `quick` (CPU, about 16 minutes: Back-Tap, three main variants, one seed, 10
 rollouts), `medium` (all five tasks x the four main variants, a second training seed on
-Back-Tap and Basket Loading, the ablations on Back-Tap and Sweeping; a few hours on 2 CPU
-cores) and `full` (the paper's protocol: five tasks x the four main variants at 20 rollouts,
+Back-Tap, Basket Loading and Hugging, the ablations on Back-Tap and Sweeping; a few hours on 2
+CPU cores) and `full` (the paper's protocol: five tasks x the four main variants at 20 rollouts,
 the three ablations on Table Sweeping and Back-Tap at 10, and the from-scratch Diffusion Policy
 baseline, whose chunks the validity check screens as on the robot).
 """
@@ -110,13 +110,14 @@ class ExperimentSettings:
 
     @classmethod
     def medium(cls, tasks=ALL_TASKS, seeds=(42,), episodes: int = 10,
-               spread_tasks: tuple[str, ...] = ("backtap", "basket"), spread_seed: int = 43,
+               spread_tasks: tuple[str, ...] = ("backtap", "basket", "hugging"),
+               spread_seed: int = 43,
                **kw: Any) -> ExperimentSettings:
         """All five tasks x the four main variants at 10 rollouts, a second training seed on
-        Back-Tap and Basket (the spread: Basket is the contact task whose variants differ at
-        this scale; Sweeping's all score 0-1/10), and the three ablations on Sweeping and
-        Back-Tap as in the paper:
-        about eight hours on 2 CPU cores, resumable at every stage. Ordered so that an
+        Back-Tap, Basket and Hugging (the spread: the contact tasks whose variants differ at
+        this scale, where a seed moves a cell by up to 0.5; Sweeping's all score 0-1/10), and
+        the three ablations on Sweeping and Back-Tap as in the paper:
+        about nine hours on 2 CPU cores, resumable at every stage. Ordered so that an
         interrupted run has the main table first: main cells, then the spread, then the
         ablations. Back-Tap trains 3600 steps, Basket and Hugging 7200, Sweeping and Cleanup
         14 400 (`MEDIUM_STEPS`); Sweeping's, Hugging's and Cleanup's demonstrations are DART
