@@ -275,12 +275,16 @@ def test_the_progress_line_says_what_remains_and_when_it_ends():
 
 def test_a_task_with_its_own_chunk_length_trains_the_stand_in_at_it(fake_pipeline, tmp_path,
                                                                     monkeypatch):
-    """Hugging's chunk (`Task.action_horizon`, 8) is what its cells train at; Back-Tap keeps
-    the preset's 40, and a base keeps its released horizon."""
+    """Hugging's chunk (`Task.action_horizon`, 8) is what its cells train at; Back-Tap, which
+    sets none, keeps the preset's 40."""
     horizons = {}
     train = E.train_or_reuse
-    monkeypatch.setattr(E, "train_or_reuse", lambda cfg, *a: horizons.setdefault(
-        a[1].parts[-3], cfg.head.action_horizon) and train(cfg, *a))
+
+    def train_noting_the_horizon(cfg, inputs, run_dir, progress):
+        horizons[run_dir.parts[-3]] = cfg.head.action_horizon  # runs/TASK/VARIANT/seedS
+        return train(cfg, inputs, run_dir, progress)
+
+    monkeypatch.setattr(E, "train_or_reuse", train_noting_the_horizon)
     s = E.ExperimentSettings.quick(tasks=("backtap", "hugging"), variants=("tactile_no_pred",),
                                    episodes=1, out_dir=tmp_path, progress=False, traces=False)
     E.run_experiment(s)

@@ -266,7 +266,7 @@ def test_the_walk_stops_only_on_a_touch_the_chest_skin_shows():
     """Under a DART recording's noise the torso may meet the person first at the garment's top
     edge, 3 cm above the chest patch: on seed 1 the torso link bore 45 N and the skin read
     nothing, yet the expert stopped and closed, a decision without a cue. The expert stops
-    on the force the torso garment's taxels bear, so the chest skin has lit before the close."""
+    on the force the chest patch's taxels bear, so the chest skin has lit before the close."""
     from univlat.sim.rollout import DartExpertController
 
     env = make_env(HumanRobotHugging(participants=(0,)))

@@ -32,10 +32,10 @@ Touch, not distance, ends the walk: once the chest patch's taxels bear more than
 force that patch's skin shows, not the torso link's: under a DART recording's waist noise the
 torso sometimes meets the person first at the garment's top edge, 3 cm above the patch, where
 the link bore up to 45 N and the skin read nothing, and the expert stopped without a cue), it
-walks on for a person-like reaction delay of
-0.2 s, then stops (the chest stays lightly in contact, about 1-3 N, with a transient of up to
-~25 N at first touch on the stiffest clothing), so the chest skin lights before the arms move,
-the cue a policy needs to stop walking. Then it closes each arm along a fixed path (shoulder
+walks on for a person-like reaction delay of 0.2 s, then stops (the chest stays lightly in
+contact, about 1-3 N, with a transient of up to ~25 N at first touch on the stiffest
+clothing), so the chest skin lights before the arms move, the cue a policy needs to stop
+walking. Then it closes each arm along a fixed path (shoulder
 adduction plus elbow flexion), slowing from 1.2 to 0.25 of the path per second as the arm nears
 the person, until its forearm presses with 4 N, then holds 8 N with a slow integral loop per
 arm. The close is as fast as the force limit allows (at 1.5x these rates the forearms' impact
