@@ -273,3 +273,44 @@ def test_views_of_two_sizes_are_refused_by_name(recorded, monkeypatch):
         handle.segment(0, 5)
     monkeypatch.setattr(LeRobotDataset, "video_frames", real)
     assert handle.segment(0, 5).shape[:2] == (5, 2)  # the same views, one size: stacked
+
+
+def test_training_on_a_hugging_recording_predicts_the_tasks_chunk(recorded, tmp_path):
+    """A simulator recording names its task; `univlat train` on it trains the stand-in at the
+    task's own chunk (Hugging's 8 tokens), as `univlat experiment` does, unless told otherwise."""
+    import shutil
+
+    root, _ = recorded
+    hug = tmp_path / "hugging"
+    shutil.copytree(root, hug)
+    (hug / "meta" / "sim_recording.json").write_text(json.dumps({"task": "hugging"}))
+
+    def trained_horizon(*extra: str) -> int:
+        out = tmp_path / f"run{len(extra)}"
+        proc = subprocess.run([sys.executable, "-m", "univlat.cli", "train", "--data", str(hug),
+                               "--backbone", "toy", "--steps", "1", "--batch-size", "2",
+                               "--quiet", "--no-tensorboard", "--out", str(out), *extra],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        cfg = json.loads((out / "checkpoint-0000001" / "config.json").read_text())
+        return cfg["head"]["action_horizon"]
+
+    assert trained_horizon() == 8
+    assert trained_horizon("--set", "head.action_horizon=16") == 16
+
+
+def test_recordings_of_tasks_with_different_chunks_are_refused_together(recorded, tmp_path):
+    import shutil
+
+    from univlat.train.inputs import recorded_chunk_overrides
+
+    root, _ = recorded
+    for task in ("hugging", "backtap"):
+        shutil.copytree(root, tmp_path / task)
+        (tmp_path / task / "meta" / "sim_recording.json").write_text(json.dumps({"task": task}))
+    assert recorded_chunk_overrides([root]) == {}  # not a simulator recording
+    assert recorded_chunk_overrides([tmp_path / "backtap"]) == {}  # the preset's chunk
+    assert recorded_chunk_overrides([tmp_path / "hugging", root]) == {"head.action_horizon": 8}
+    refused = r"hugging.*8 tokens.*backtap.*preset.*head\.action_horizon"
+    with pytest.raises(ValueError, match=refused):
+        recorded_chunk_overrides([tmp_path / "hugging", tmp_path / "backtap"])

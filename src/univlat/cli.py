@@ -58,9 +58,19 @@ def cmd_train(args: argparse.Namespace) -> int:
         from univlat.data.lerobot import DatasetError, LeRobotDataset
         from univlat.data.lerobot_source import DatasetKeys, check_dataset
         from univlat.tactile.layout import load_layout
-        from univlat.train.inputs import layout_overrides, lerobot_training_inputs
+        from univlat.train.inputs import (
+            layout_overrides,
+            lerobot_training_inputs,
+            recorded_chunk_overrides,
+        )
 
         layout = load_layout(args.layout)
+        chunk = {} if "head.action_horizon" in overrides else recorded_chunk_overrides(args.data)
+        if chunk:
+            logging.getLogger("univlat").info(
+                "the recording's task predicts %d-token chunks (head.action_horizon; --set "
+                "head.action_horizon=N to change)", chunk["head.action_horizon"])
+            overrides.update(chunk)
         cfg = make_config(args.preset, args.variant, **overrides, **layout_overrides(layout))
         for path in args.data:  # the cheap checks before the backbone loads (seconds to minutes)
             problems = check_dataset(LeRobotDataset(path), layout, DatasetKeys(), cfg.state_dim,
@@ -267,7 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data", nargs="+", default=["synthetic"], metavar="PATH",
                    help="LeRobot datasets, one per task: directories or hub repo ids "
                    "(user/name[@revision], from the local Hugging Face cache, downloaded when "
-                   "a network is there), or 'synthetic'")
+                   "a network is there), or 'synthetic'; a simulator recording whose task "
+                   "predicts its own chunk (Hugging: 8 tokens) trains at that length")
     t.add_argument("--layout", default=None,
                    help="skin layout file (JSON/YAML); default: the JQ garment")
     t.add_argument("--deadband", type=float, default=2.0,

@@ -31,6 +31,7 @@ from univlat.eval.tables import ABLATION_VARIANTS, MAIN_VARIANTS
 from univlat.model.backbone import build_backbone
 from univlat.model.checkpoint_io import latest_checkpoint
 from univlat.sim.evaluate import EVAL_SEED, EvalSettings, evaluate
+from univlat.sim.tasks import task_chunk_overrides
 from univlat.tactile.layout import jq_garment
 from univlat.train.inputs import layout_overrides, lerobot_training_inputs
 from univlat.train.trainer import RunSettings, train_policy
@@ -338,15 +339,6 @@ def _train_standin(cell: Cell, kind: str, s: ExperimentSettings, data: Path,
         return inputs[kind]
 
     return train_or_reuse(cfg, load, run_dir, s.progress)
-
-
-def task_chunk_overrides(task: str) -> dict[str, int]:
-    """The stand-in's chunk length where the task sets its own (`Task.action_horizon`). A
-    base keeps its released horizon: its action head was pretrained at that length."""
-    from univlat.sim.tasks import make_task
-
-    horizon = make_task(task).action_horizon
-    return {} if horizon is None else {"head.action_horizon": horizon}
 
 
 def _train_on_base(cell: Cell, base: Path, s: ExperimentSettings, data: Path, layout,

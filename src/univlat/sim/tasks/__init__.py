@@ -22,4 +22,11 @@ def make_task(name: str) -> Task:
     return getattr(import_module(module), cls)()
 
 
-__all__ = ["TASKS", "Task", "TaskResult", "make_task"]
+def task_chunk_overrides(task: str) -> dict[str, int]:
+    """The stand-in's chunk length where the task sets its own (`Task.action_horizon`). A
+    released base keeps its horizon: its action head was pretrained at that length."""
+    horizon = make_task(task).action_horizon
+    return {} if horizon is None else {"head.action_horizon": horizon}
+
+
+__all__ = ["TASKS", "Task", "TaskResult", "make_task", "task_chunk_overrides"]
