@@ -214,6 +214,9 @@ def test_dart_noise_on_the_command_line_is_every_tasks():
     assert plain.dart_for("basket") == 0.0
     args = parser.parse_args(["experiment", "--profile", "medium", "--dart-noise", "0.01"])
     assert {experiment_settings(args).dart_for(t) for t in E.ALL_TASKS} == {0.01}
+    assert plain.deadband == 2.0
+    args = parser.parse_args(["experiment", "--tasks", "sweeping", "--deadband", "4"])
+    assert experiment_settings(args).deadband == 4.0
 
 
 def test_stage_timings_survive_a_resume(fake_pipeline, tmp_path):
@@ -291,3 +294,32 @@ def test_a_task_with_its_own_chunk_length_trains_the_stand_in_at_it(fake_pipelin
     assert horizons == {"backtap": 40, "hugging": 8}
     assert E.task_chunk_overrides("hugging") == {"head.action_horizon": 8}
     assert E.task_chunk_overrides("sweeping") == {}
+
+
+def test_the_skin_deadband_is_the_experiments_and_a_run_of_another_is_not_reused(
+        fake_pipeline, monkeypatch, tmp_path):
+    """`deadband` reaches the training inputs (the paper's 2 counts by default); a run dir
+    whose checkpoint was preprocessed with another deadband is refused, naming both, rather
+    than resumed or reused with features it was not trained on."""
+    import json
+
+    seen = []
+    inputs = E.lerobot_training_inputs
+    monkeypatch.setattr(E, "lerobot_training_inputs",
+                        lambda *a, **kw: seen.append(kw["deadband"]) or inputs(*a, **kw))
+    s = E.ExperimentSettings.quick(variants=("tactile_no_pred",), episodes=1, out_dir=tmp_path,
+                                   progress=False, traces=False)
+    assert s.deadband == 2.0
+    s = E.ExperimentSettings.quick(variants=("tactile_no_pred",), episodes=1, out_dir=tmp_path,
+                                   progress=False, traces=False, deadband=4.0)
+    E.run_experiment(s)
+    assert seen == [4.0]
+
+    run = tmp_path / "other" / "checkpoint-0000600"
+    run.mkdir(parents=True)
+    (run / "normalization.json").write_text(json.dumps(
+        {"extras": {"tactile_preprocessor": {"deadband": 2.0}}}))
+    E.check_run_deadband(run.parent, 2.0)  # the same: reused
+    E.check_run_deadband(tmp_path / "fresh", 4.0)  # nothing there yet
+    with pytest.raises(E.ConfigError, match=r"deadband.*2\.0.*4\.0"):
+        E.check_run_deadband(run.parent, 4.0)

@@ -17,7 +17,7 @@ def experiment_settings(args: argparse.Namespace) -> ExperimentSettings:
 
     kw = {"out_dir": Path(args.out), "workers": args.workers, "progress": not args.quiet,
           "traces": not args.no_traces}
-    for key in ("demos", "steps", "batch_size", "lr", "record_seed", "dart_noise"):
+    for key in ("demos", "steps", "batch_size", "lr", "record_seed", "dart_noise", "deadband"):
         if getattr(args, key) is not None:
             kw[key] = getattr(args, key)
     if args.steps is not None:
@@ -145,6 +145,9 @@ def add_eval_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
                    "(command units) in what the expert executes, its clean decision recorded "
                    "(default: 0, but Table Sweeping and Cleanup 0.02 and Hugging 0.1 in the "
                    "medium and full profiles)")
+    e.add_argument("--deadband", type=finite_float(0.0), default=None, metavar="COUNTS",
+                   help="skin deadband the policies are trained with, in counts after baseline "
+                   "removal (default: the paper's 2; a probe where the skin's noise passes it)")
     e.add_argument("--workers", type=bounded_int(1), default=2, help="parallel rollout processes")
     e.add_argument("--no-traces", action="store_true", help="do not keep per-rollout skin "
                    "traces (no contact-dynamics plots or body maps)")

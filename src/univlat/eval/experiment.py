@@ -94,6 +94,10 @@ class ExperimentSettings:
     # Cleanup's demonstrations need recovery labels (BENCHMARKS.md, "Why Sweeping fails at the
     # medium scale", "Hugging on recovery demonstrations", "Cleanup on DART demonstrations")
     task_dart: dict[str, float] = field(default_factory=dict)
+    # skin deadband in counts after baseline removal (the paper's fixed 2); where the skin's noise
+    # passes it (BENCHMARKS.md, "Sweeping: the skin's noise through the deadband") a larger one
+    # is a probe of the benchmark, not the paper's recipe
+    deadband: float = 2.0
     progress: bool = True
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -171,6 +175,16 @@ def run_settings(run_dir: Path, steps: int, progress: bool) -> RunSettings:
     return RunSettings(out_dir=run_dir, log_every=50, save_every=interim_every(steps),
                        keep_last=1, progress=progress, tensorboard=False,
                        resume=latest_checkpoint(run_dir) is not None)
+
+
+def check_run_deadband(run_dir: Path, deadband: float) -> None:
+    """Refuse to reuse or resume a run whose checkpoints saw the skin through another deadband:
+    its tactile pathway was trained on other features."""
+    for norm in sorted(Path(run_dir).glob("checkpoint-*/normalization.json")):
+        pre = json.loads(norm.read_text()).get("extras", {}).get("tactile_preprocessor") or {}
+        if "deadband" in pre and float(pre["deadband"]) != float(deadband):
+            raise ConfigError(f"{norm}: deadband {float(pre['deadband'])} counts, this run asks "
+                              f"for {float(deadband)}; pass that deadband or another --out")
 
 
 def train_or_reuse(cfg, inputs, run_dir: Path, progress: bool) -> Path:
@@ -332,12 +346,14 @@ def _train_standin(cell: Cell, kind: str, s: ExperimentSettings, data: Path,
             t0 = time.time()
             encoder = build_backbone(cfg.backbone, cfg.head.backbone_embedding_dim)
             inputs[kind] = lerobot_training_inputs([data], cfg, layout, encoder,
+                                                   deadband=s.deadband,
                                                    cache_dir=s.out_dir / "cache",
                                                    progress=s.progress)
             key = f"{cell.task}/{kind}/load+encode"  # a resumed run adds, as every stage
             s.timings[key] = round(s.timings.get(key, 0.0) + time.time() - t0, 1)
         return inputs[kind]
 
+    check_run_deadband(run_dir, s.deadband)
     return train_or_reuse(cfg, load, run_dir, s.progress)
 
 
@@ -348,6 +364,7 @@ def _train_on_base(cell: Cell, base: Path, s: ExperimentSettings, data: Path, la
 
     steps = s.steps_for(cell.task)
     ckpt = run_dir / f"checkpoint-{steps:07d}"
+    check_run_deadband(run_dir, s.deadband)
     if ckpt.exists():
         return ckpt
     overrides: dict[str, Any] = {"optim.steps": steps, "optim.batch_size": s.batch_size,
@@ -355,8 +372,8 @@ def _train_on_base(cell: Cell, base: Path, s: ExperimentSettings, data: Path, la
     if s.lr is not None:
         overrides["optim.lr"] = s.lr
     run = prepare_base_run(base, cell.variant, [data], layout, overrides=overrides,
-                           embodiment=s.embodiment, cache_dir=s.out_dir / "cache",
-                           progress=s.progress)
+                           embodiment=s.embodiment, deadband=s.deadband,
+                           cache_dir=s.out_dir / "cache", progress=s.progress)
     train_policy(run.model.cfg, run.dataset, run.normalizer,
                  run_settings(run_dir, steps, s.progress), model=run.model)
     return ckpt
