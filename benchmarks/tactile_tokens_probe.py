@@ -7,10 +7,13 @@ predicted chunk, pooled over the N tokens. Printed:
 - the collapse monitors training logs for the prediction variants (mean off-diagonal cosine of
   the pooled tokens, per-dimension std of their unit vectors), here for any tactile variant, so
   Tactile w/o Prediction can be set beside the others;
-- touch separation: the distance between the mean token of touched chunks (the recording's
-  press/release events, for tasks that log them: Back-Tap) and of untouched ones, over the
-  mean distance of a token to its own class mean. Near 0: the pathway carries no sign of
-  touch, and the policy cannot act on it.
+- touch separation: the distance between the mean token of touched chunks and of untouched
+  ones, over the mean distance of a token to its own class mean. Touched: between the
+  recording's press and release events where the task logs them (Back-Tap); elsewhere, the
+  task's contact skin (`univlat.eval.contact.CONTACT_DEVICES`: Sweeping's and Cleanup's left
+  sleeve, Hugging's torso) reading at least `TOUCH_COUNTS` above its baseline on some taxel
+  at the chunk's first frame. Near 0: the pathway carries no sign of touch, and the policy
+  cannot act on it.
 
     python benchmarks/tactile_tokens_probe.py CHECKPOINT DATASET [--episodes 2] [--execute 16]
 """
@@ -18,6 +21,10 @@ predicted chunk, pooled over the N tokens. Printed:
 from __future__ import annotations
 
 import numpy as np
+
+# counts above baseline on one taxel that mark a touch: 8x the simulated skin's noise std (1
+# count), 0.2 N at its 40 counts per newton
+TOUCH_COUNTS = 8.0
 
 
 def tokens_and_touch(checkpoint: str, data: str, episode: int, execute: int
@@ -52,16 +59,25 @@ def tokens_and_touch(checkpoint: str, data: str, episode: int, execute: int
     z = np.concatenate(tokens)
     meta = json.loads((Path(data) / "meta" / "sim_recording.json").read_text())
     fps = json.loads((Path(data) / "meta" / "info.json").read_text())["fps"]
-    events = meta["episodes"][episode]["events"]
-    # the controller stands for its calibration, then predicts every `execute` steps
-    calibration = inspect.signature(PolicyController).parameters["calibration_steps"].default
-    first = calibration - 1
-    times = (first + execute * np.arange(len(z))) / fps
+    # the skin is calibrated before the clock: a chunk is predicted at step 0, then every
+    # `execute` steps
+    frames = execute * np.arange(len(z))
+    events = meta["episodes"][episode].get("events", [])
+    presses = [(t0, name) for t0, name in events if name in ("press", "release")]
     touched = np.zeros(len(z), bool)
-    for t0, name in events:
-        if name in ("press", "release"):
-            touched[times >= t0] = name == "press"
-    return z, touched
+    if presses:
+        for t0, name in presses:
+            touched[frames / fps >= t0] = name == "press"
+        return z, touched
+    from univlat.data.lerobot import LeRobotDataset
+    from univlat.eval.contact import contact_device
+    from univlat.tactile.preprocess import estimate_baseline
+
+    key = f"observation.tactile.{contact_device(meta.get('task'))}"
+    raw = LeRobotDataset(data).load_episode(episode, [key])[key].astype(np.float32)
+    calibration = inspect.signature(PolicyController).parameters["calibration_steps"].default
+    above = raw - estimate_baseline(raw, calibration)
+    return z, above[np.minimum(frames, len(raw) - 1)].max(1) >= TOUCH_COUNTS
 
 
 def separation(z: np.ndarray, touched: np.ndarray) -> float:

@@ -95,7 +95,7 @@ class ExperimentSettings:
     # medium scale", "Hugging on recovery demonstrations", "Cleanup on DART demonstrations")
     task_dart: dict[str, float] = field(default_factory=dict)
     # skin deadband in counts after baseline removal (the paper's fixed 2); where the skin's noise
-    # passes it (BENCHMARKS.md, "Sweeping: the skin's noise through the deadband") a larger one
+    # passes it (BENCHMARKS.md, "Sweeping: a press the skin does not feel") a larger one
     # is a probe of the benchmark, not the paper's recipe
     deadband: float = 2.0
     progress: bool = True

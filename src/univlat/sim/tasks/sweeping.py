@@ -50,8 +50,11 @@ up to 8 cm further so the farthest object still to cross lies 6 cm inside the ha
 none behind the forearm's proximal end).
 The press pose comes from a damped least-squares IK at reset (waist roll/pitch + the seven
 left-arm joints) that lays the forearm, wrist and hand capsules level and parallel to x at the
-table height, so the forearm sleeve bears the table contact and the skin tells the policy when
-it is on the table.
+table height. The sleeve feels the press only where the forearm bears it: the cuff on the wrist
+links carries no skin. Measured over the expert's episodes (seeds 0-4,
+`benchmarks/sweeping_press_visibility.py`): the forearm bears the press in 30 % of the pressed
+steps, and the sleeve feels it in 96 % of those. In the other 70 % the cuff alone bears it and
+the sleeve feels nothing, so the skin does not show the 6 N loop a policy must learn.
 
 Success (paper: all five objects cross the blue divider without falling off the table; large
 unsafe interactions with the table fail; 60 s timeout). Measured here:
