@@ -302,7 +302,7 @@ def test_training_on_a_hugging_recording_predicts_the_tasks_chunk(recorded, tmp_
 def test_recordings_of_tasks_with_different_chunks_are_refused_together(recorded, tmp_path):
     import shutil
 
-    from univlat.train.inputs import recorded_chunk_overrides
+    from univlat.sim.tasks import recorded_chunk_overrides
 
     root, _ = recorded
     for task in ("hugging", "backtap"):

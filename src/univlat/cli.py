@@ -57,15 +57,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         from univlat.data.lerobot import DatasetError, LeRobotDataset
         from univlat.data.lerobot_source import DatasetKeys, check_dataset
+        from univlat.data.report import recorded_task
         from univlat.tactile.layout import load_layout
-        from univlat.train.inputs import (
-            layout_overrides,
-            lerobot_training_inputs,
-            recorded_chunk_overrides,
-        )
+        from univlat.train.inputs import layout_overrides, lerobot_training_inputs
 
         layout = load_layout(args.layout)
-        chunk = {} if "head.action_horizon" in overrides else recorded_chunk_overrides(args.data)
+        chunk = {}
+        if "head.action_horizon" not in overrides and any(map(recorded_task, args.data)):
+            from univlat.sim.tasks import recorded_chunk_overrides  # the sim extra's tasks
+
+            chunk = recorded_chunk_overrides(args.data)
         if chunk:
             logging.getLogger("univlat").info(
                 "the recording's task predicts %d-token chunks (head.action_horizon; --set "

@@ -28,28 +28,6 @@ def layout_overrides(layout: SkinLayout) -> dict:
             "tactile.region_dims": list(layout.feature_dims)}
 
 
-def recorded_chunk_overrides(paths: Sequence[str | Path]) -> dict[str, int]:
-    """The chunk length of the simulator task the datasets were recorded from, where that task
-    sets its own (`Task.action_horizon`: a chunk longer than the expert's reaction teaches the
-    policy to act before the touch it reacts to). Datasets that are not simulator recordings
-    say nothing; recordings of tasks with different chunks cannot share one model."""
-    from univlat.data.report import recorded_task
-
-    tasks = {str(p): t for p in paths if (t := recorded_task(p)) is not None}
-    if not tasks:
-        return {}
-    from univlat.sim.tasks import task_chunk_overrides
-
-    chunks = {path: task_chunk_overrides(task).get("head.action_horizon")
-              for path, task in tasks.items()}
-    if len(set(chunks.values())) > 1:
-        said = "; ".join(f"{path} ({tasks[path]}) " + (f"{n} tokens" if n else "the preset's")
-                         for path, n in chunks.items())
-        raise ValueError(f"--data: the recordings' tasks predict different chunks ({said}); "
-                         "pass --set head.action_horizon=N to train them together")
-    return task_chunk_overrides(next(iter(tasks.values())))
-
-
 def lerobot_training_inputs(paths: Sequence[str | Path], cfg: PolicyConfig, layout: SkinLayout,
                             encoder: VisionLanguageBackbone | ScratchImageEncoder,
                             deadband: float = 2.0, cache_dir: Path | bool | None = True,
