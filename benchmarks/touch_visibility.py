@@ -83,7 +83,7 @@ def main() -> None:
     args = p.parse_args()
     per_body: dict[str, list[np.ndarray]] = defaultdict(list)
     felt_body: dict[str, list[np.ndarray]] = defaultdict(list)
-    any_sensed, any_contact, total = [], [], 0
+    any_sensed, any_contact, any_felt, total = [], [], [], 0
     skin_of: dict[str, str] = {}
     for seed in args.seeds:
         forces, device_of, lit = contact_by_body(args.task, seed, tuple(args.others))
@@ -92,6 +92,7 @@ def main() -> None:
         total += steps
         sensed = np.zeros(steps, bool)
         contact = np.zeros(steps, bool)
+        felt_any = np.zeros(steps, bool)  # a sensed body in contact and its skin lit
         for body, f in forces.items():
             on = f > CONTACT_N
             contact |= on
@@ -99,11 +100,14 @@ def main() -> None:
             felt = lit[dev] >= args.counts if dev else np.zeros(steps, bool)
             if dev:
                 sensed |= on
+                felt_any |= on & felt
             per_body[body].append(f)
             felt_body[body].append(felt)
         any_sensed.append(sensed)
         any_contact.append(contact)
+        any_felt.append(felt_any)
     contact, sensed = np.concatenate(any_contact), np.concatenate(any_sensed)
+    felt_any = np.concatenate(any_felt)
     print(f"{args.task}, seeds {args.seeds}: {total} control steps, in contact in "
           f"{contact.sum()} ({contact.sum() / 50:.1f} s)")
     for body in sorted(per_body, key=lambda b: -sum((f > CONTACT_N).sum() for f in per_body[b])):
@@ -117,7 +121,8 @@ def main() -> None:
     unsensed = contact & ~sensed
     print(f"  through a sensed body: {(contact & sensed).sum()} steps; through unsensed bodies "
           f"alone: {unsensed.sum()} ({unsensed.sum() / max(contact.sum(), 1):.0%} of the "
-          f"contact steps)")
+          f"contact steps); felt (a sensed body in contact, its skin lit): {felt_any.sum()} "
+          f"({felt_any.sum() / max(contact.sum(), 1):.0%})")
 
 
 if __name__ == "__main__":

@@ -51,10 +51,11 @@ none behind the forearm's proximal end).
 The press pose comes from a damped least-squares IK at reset (waist roll/pitch + the seven
 left-arm joints) that lays the forearm, wrist and hand capsules level and parallel to x at the
 table height. The sleeve feels the press only where the forearm bears it: the cuff on the wrist
-links carries no skin. Measured over the expert's episodes (seeds 0-4,
-`benchmarks/sweeping_press_visibility.py`): the forearm bears the press in 30 % of the pressed
-steps, and the sleeve feels it in 96 % of those. In the other 70 % the cuff alone bears it and
-the sleeve feels nothing, so the skin does not show the 6 N loop a policy must learn.
+links carries no skin, and the upper arm's contact on the table's edge lands below its taxels.
+Measured over the expert's episodes (seeds 0-4, `benchmarks/touch_visibility.py --task
+sweeping --with table obj_ic_card obj_cardboard_card`): the skin is lit in 25 % of the steps
+that press the table or a card, and the cuff alone bears the press in 59 %, so the skin does not
+show most of the 6 N loop a policy must learn.
 
 Success (paper: all five objects cross the blue divider without falling off the table; large
 unsafe interactions with the table fail; 60 s timeout). Measured here:
