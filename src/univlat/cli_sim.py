@@ -89,6 +89,13 @@ def drift_title(eval_dir: Path) -> str:
             f"({summary.get('successes', '?')}/{summary.get('episodes', '?')} successful)")
 
 
+def cmd_touch(args: argparse.Namespace) -> int:
+    from univlat.sim.touch_audit import audit_expert, format_audit
+
+    print(format_audit(audit_expert(args.task, args.seeds, args.others, args.counts)))
+    return 0
+
+
 def cmd_tasks(args: argparse.Namespace) -> int:
     from univlat.sim.tasks import make_task
 
@@ -119,7 +126,7 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
                      ) -> argparse._SubParsersAction:
     """`sim record|eval|tasks` and `bench`; returns the `sim` subcommands, so the deployment
     commands can add `sim robot` beside them."""
-    from univlat.cli_args import HelpFormatter, add_scale_options, bounded_int
+    from univlat.cli_args import HelpFormatter, add_scale_options, bounded_int, finite_float
 
     fmt = HelpFormatter
     sim = sub.add_parser("sim", help="the simulated G1 with whole-body skin (MuJoCo)")
@@ -181,6 +188,20 @@ def add_sim_commands(sub: argparse._SubParsersAction, variants: tuple[str, ...]
     d.add_argument("--out", default=None, help="figure path (default: EVAL/drift.png)")
     d.add_argument("--title", default=None, help="figure title")
     d.set_defaults(func=cmd_drift)
+
+    c = ssub.add_parser("touch", help="which of a task's contacts the skin can feel: the "
+                        "expert's contact force per robot body, and whether that body's skin "
+                        "is lit", formatter_class=fmt)
+    c.add_argument("--task", choices=TASK_NAMES, required=True, help="which task's expert")
+    c.add_argument("--seeds", type=bounded_int(0), nargs="+", default=[0, 1, 2, 3, 4],
+                   help="expert episodes to run")
+    c.add_argument("--with", dest="others", nargs="+", default=(), metavar="BODY",
+                   help="only contacts with these bodies of the scene (default: anything but "
+                   "the robot and the floor)")
+    c.add_argument("--counts", type=finite_float(0.0), default=8.0,
+                   help="counts above an episode's first frame that mark a felt touch; 8 is "
+                   "8x the skin's noise std, 0.2 N")
+    c.set_defaults(func=cmd_touch)
 
     t = ssub.add_parser("tasks", help="list the tasks")
     t.set_defaults(func=cmd_tasks)

@@ -40,7 +40,7 @@ the bin, walk until the box is over its centre, and open the arms so the box dro
 come from a small damped-least-squares IK on a scratch copy of the model, once per episode.
 The squeeze lands on the wrist-pitch links (median 45 N a side), which carry no skin: the
 sleeves never touch the box, and the skin is lit in 20 % of the expert's contact steps (the
-sweep's forearm on the table; seeds 0-1, `benchmarks/touch_visibility.py --task cleanup`).
+sweep's forearm on the table; `univlat sim touch --task cleanup --seeds 0 1`).
 A DART recording (the benchmark's) overturns the turn to the bin in half its episodes
 (`overturn`): after a drawn pause, what is executed turns on past the bin's heading for a
 drawn time while the labels are the expert's way back, the correction trained policies that

@@ -52,7 +52,7 @@ The press pose comes from a damped least-squares IK at reset (waist roll/pitch +
 left-arm joints) that lays the forearm, wrist and hand capsules level and parallel to x at the
 table height. The sleeve feels the press only where the forearm bears it: the cuff on the wrist
 links carries no skin, and the upper arm's contact on the table's edge lands below its taxels.
-Measured over the expert's episodes (seeds 0-4, `benchmarks/touch_visibility.py --task
+Measured over the expert's episodes (seeds 0-4, `univlat sim touch --task
 sweeping --with table obj_ic_card obj_cardboard_card`): the skin is lit in 25 % of the steps
 that press the table or a card, and the cuff alone bears the press in 59 %, so the skin does not
 show most of the 6 N loop a policy must learn.
