@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# counts above baseline on one taxel that mark a touch: 8x the simulated skin's noise std (1
-# count), 0.2 N at its 40 counts per newton
-TOUCH_COUNTS = 8.0
+from univlat.sim.touch_audit import TOUCH_COUNTS  # what a felt touch is, as `sim touch` counts
 
 
 def tokens_and_touch(checkpoint: str, data: str, episode: int, execute: int

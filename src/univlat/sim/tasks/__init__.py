@@ -41,14 +41,14 @@ def recorded_chunk_overrides(paths: Sequence[str | Path]) -> dict[str, int]:
     tasks = {str(p): t for p in paths if (t := recorded_task(p)) is not None}
     if not tasks:
         return {}
-    chunks = {path: task_chunk_overrides(task).get("head.action_horizon")
-              for path, task in tasks.items()}
+    chunks = {path: make_task(task).action_horizon for path, task in tasks.items()}
     if len(set(chunks.values())) > 1:
         said = "; ".join(f"{path} ({tasks[path]}) " + (f"{n} tokens" if n else "the preset's")
                          for path, n in chunks.items())
         raise ValueError(f"--data: the recordings' tasks predict different chunks ({said}); "
                          "pass --set head.action_horizon=N to train them together")
-    return task_chunk_overrides(next(iter(tasks.values())))
+    horizon = next(iter(chunks.values()))
+    return {} if horizon is None else {"head.action_horizon": horizon}
 
 
 __all__ = ["TASKS", "Task", "TaskResult", "make_task", "recorded_chunk_overrides",
